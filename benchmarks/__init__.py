@@ -1,0 +1,1 @@
+"""Benchmarks of dtxd: each module has `run() -> dict`; `python -m benchmarks` runs them all."""

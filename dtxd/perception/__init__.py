@@ -1,0 +1,1 @@
+"""Perception: pure functions that turn camera frames and audio into DTXNET's inputs."""

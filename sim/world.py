@@ -1,0 +1,204 @@
+"""The twin world: MuJoCo physics of the flexible arm and the drum, with camera and microphone.
+
+This is physics only. The drivers' twins (servo bus, camera, microphone) sit on top of it and
+reach it through this API; nothing here knows about Dynamixel packets or RealSense frames.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")  # CPU offscreen rendering; must precede the import
+import mujoco
+
+from sim.mjcf import build_mjcf
+from sim.params import WorldParams
+from sim.sound import DrumSynth
+
+MOTORS = ("shoulder", "elbow")
+STICK_GEOMS = ("stick", "mallet")
+# Contacts that break for less than this are one strike (solver chatter), not a bounce.
+CONTACT_DEBOUNCE = 0.005  # s
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Motor-side state of the two servos, as their encoders and current sensors see it."""
+
+    angle: np.ndarray  # rad
+    velocity: np.ndarray  # rad/s
+    torque: np.ndarray  # N m, applied by the motor
+
+
+@dataclass
+class ImpactEvent:
+    """One strike of the stick on the drumhead. `impulse` grows until the contact ends."""
+
+    time: float  # s, world time of the onset
+    normal_speed: float  # m/s, stick speed along the head's normal just before contact
+    impulse: float = 0.0  # N s, integral of the normal contact force
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """What no sensor reports: the real posture of the soft arm, for tests and plots."""
+
+    tip: np.ndarray  # m, end of link 2
+    rigid_tip: np.ndarray  # m, where the tip would be if the links were rigid
+    mallet: np.ndarray  # m, centre of the stick's mallet
+    flex_angles: np.ndarray  # rad, bending hinges of link 1 then link 2
+    sponge_angle: float  # rad
+
+    @property
+    def tip_error(self) -> float:
+        """Distance between the real and the rigid-kinematics tip, m."""
+        return float(np.linalg.norm(self.tip - self.rigid_tip))
+
+
+class World:
+    """Arm, drum, camera and microphone, advanced one control period at a time."""
+
+    def __init__(self, params: WorldParams | None = None, seed: int = 0) -> None:
+        self.params = params or WorldParams()
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(self.params))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._motor_q = np.array([m.joint(n).qposadr[0] for n in MOTORS])
+        self._motor_v = np.array([m.joint(n).dofadr[0] for n in MOTORS])
+        self._flex_q = np.array(
+            [m.joint(j).qposadr[0] for j in range(m.njnt) if m.joint(j).name.startswith("link")]
+        )
+        self._head = m.geom("head").id
+        self._stick = {m.geom(n).id for n in STICK_GEOMS}
+        self._jacp = np.zeros((3, m.nv))
+        self._qvel_prev = np.zeros(m.nv)
+        self._force = np.zeros(6)
+        self._renderer: mujoco.Renderer | None = None
+        self.reset(seed)
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def reset(
+        self,
+        seed: int | None = None,
+        angle: tuple[float, float] = (0.0, 0.0),
+        velocity: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
+        """Time 0, links straight, motors at `angle` (rad) turning at `velocity` (rad/s).
+
+        A new seed reseeds all noise; without one the previous seed is used again.
+        """
+        if seed is not None:
+            self.seed = seed
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._motor_q] = angle
+        self.data.qvel[self._motor_v] = velocity
+        mujoco.mj_forward(self.model, self.data)
+        self._synth = DrumSynth(self.params.sound, np.random.default_rng(self.seed))
+        self._audio: list[np.ndarray] = []
+        self.impacts: list[ImpactEvent] = []
+        self._touching = False
+        self._last_touch = -np.inf
+
+    def close(self) -> None:
+        """Release the offscreen renderer (its GL context is not freed reliably at exit)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- stepping --------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def step(self, torque: np.ndarray | tuple[float, float]) -> list[ImpactEvent]:
+        """Hold `torque` (N m, clamped to the limit) for one control period; return new impacts."""
+        lim = self.params.torque_limit
+        u = np.clip(np.asarray(torque, dtype=float), -lim, lim)
+        if not np.all(np.isfinite(u)) or u.shape != (2,):
+            raise ValueError(f"torque must be two finite numbers, got {torque!r}")
+        first = len(self.impacts)
+        self.data.ctrl[:] = u
+        for _ in range(self.params.substeps):
+            self._qvel_prev[:] = self.data.qvel
+            mujoco.mj_step(self.model, self.data)
+            if self.data.ncon or self._touching:
+                self._track_contact()
+        self._synthesise(u)
+        return self.impacts[first:]
+
+    def _track_contact(self) -> None:
+        d = self.data
+        force = 0.0
+        for i in range(d.ncon):
+            g1, g2 = d.contact.geom[i]
+            if (g1 == self._head and g2 in self._stick) or (g2 == self._head and g1 in self._stick):
+                if force == 0.0 and not self._touching:
+                    self._onset(i)
+                mujoco.mj_contactForce(self.model, d, i, self._force)
+                force += abs(self._force[0])
+        if force > 0.0:
+            self._touching = True
+            self._last_touch = d.time
+            self.impacts[-1].impulse += force * self.model.opt.timestep
+        else:
+            self._touching = False
+
+    def _onset(self, i: int) -> None:
+        d = self.data
+        if d.time - self._last_touch < CONTACT_DEBOUNCE:
+            return
+        con = d.contact[i]
+        stick_geom = con.geom[0] if con.geom[0] in self._stick else con.geom[1]
+        mujoco.mj_jac(self.model, d, self._jacp, None, con.pos, self.model.geom_bodyid[stick_geom])
+        speed = abs(float(con.frame[:3] @ (self._jacp @ self._qvel_prev)))
+        self.impacts.append(ImpactEvent(time=float(d.time), normal_speed=speed))
+        self._synth.strike(float(d.time), speed)
+
+    def _synthesise(self, u: np.ndarray) -> None:
+        fs = self.params.sound.sample_rate
+        n = round(self.time * fs) - round(self._synth.time * fs)
+        speed = self.data.qvel[self._motor_v]
+        self._audio.append(self._synth.block(n, speed, u))
+
+    # -- sensors ---------------------------------------------------------------------------
+    def joint_state(self) -> JointState:
+        """Motor-side angle, velocity and torque of shoulder and elbow (no link bending in them)."""
+        d = self.data
+        return JointState(
+            angle=d.qpos[self._motor_q].copy(),
+            velocity=d.qvel[self._motor_v].copy(),
+            torque=d.actuator_force.copy(),
+        )
+
+    def pull_audio(self) -> np.ndarray:
+        """All microphone samples produced since the last pull (float32, 48 kHz)."""
+        out = np.concatenate(self._audio) if self._audio else np.zeros(0, np.float32)
+        self._audio = []
+        return out
+
+    def render(self) -> np.ndarray:
+        """The D435's view: an HxWx3 uint8 RGB frame."""
+        cam = self.params.camera
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, cam.height, cam.width)
+        self._renderer.update_scene(self.data, camera="d435")
+        return self._renderer.render()
+
+    def ground_truth(self) -> GroundTruth:
+        """Real tip, rigid-kinematics tip, mallet and bending angles, for tests and plots."""
+        d = self.data
+        q1, q2 = d.qpos[self._motor_q]
+        l1, l2 = self.params.link1.length, self.params.link2.length
+        rigid = np.array(
+            [l1 * np.cos(q1) + l2 * np.cos(q1 + q2), l1 * np.sin(q1) + l2 * np.sin(q1 + q2), 0.0]
+        )
+        return GroundTruth(
+            tip=d.site("tip").xpos.copy(),
+            rigid_tip=rigid,
+            mallet=d.site("mallet").xpos.copy(),
+            flex_angles=d.qpos[self._flex_q].copy(),
+            sponge_angle=float(d.qpos[self.model.joint("sponge").qposadr[0]]),
+        )

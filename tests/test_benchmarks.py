@@ -1,0 +1,33 @@
+"""The benchmark runner runs and writes JSON with the machine, versions and figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks import sim_speed
+from benchmarks.__main__ import main
+
+
+def test_sim_speed_reports_realtime_multiples() -> None:
+    r = sim_speed.run(quick=True)
+    assert r["periods"] == sim_speed.QUICK_PERIODS
+    assert r["physics_x_realtime"] > r["with_frame_x_realtime"] > 0
+    assert r["frame_640x480_ms_median"] > 0
+
+
+def test_runner_writes_one_json_with_machine_and_versions(tmp_path: Path) -> None:
+    out = tmp_path / "results.json"
+    assert main(["sim_speed", "--quick", "--out", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["quick"] is True
+    assert data["sim_speed"]["physics_x_realtime"] > 0
+    assert data["versions"]["mujoco"]
+    assert data["machine"]["cores"] >= 1
+
+
+def test_runner_names_an_unknown_benchmark() -> None:
+    with pytest.raises(SystemExit):
+        main(["warp_drive"])

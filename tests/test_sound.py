@@ -1,0 +1,62 @@
+"""The band-peak measure and the drum synthesiser, on signals whose answer is known."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from dtxd.perception.sound import band_peak
+from sim.params import SoundParams
+from sim.sound import DrumSynth
+
+FS = 48_000
+N = FS // 15
+
+
+def _sine(freq: float, amp: float) -> np.ndarray:
+    return amp * np.sin(2 * np.pi * freq * np.arange(N) / FS)
+
+
+@pytest.mark.parametrize("amp", [0.01, 0.5])
+def test_band_peak_reads_the_amplitude_of_a_sine_in_band(amp: float) -> None:
+    # 285 Hz sits on a bin of a 3200-sample window at 48 kHz (15 Hz spacing).
+    assert band_peak(_sine(285.0, amp), FS) == pytest.approx(amp, rel=0.01)
+    # Between bins the Hann window loses at most 1.5 dB.
+    assert 0.84 * amp < band_peak(_sine(292.5, amp), FS) <= amp
+
+
+def test_band_peak_ignores_tones_outside_the_band() -> None:
+    assert band_peak(_sine(150.0, 0.5) + _sine(450.0, 0.5), FS) < 0.01
+
+
+@pytest.mark.parametrize("bad", [np.zeros(1), np.zeros((2, 100))])
+def test_band_peak_names_a_bad_window(bad: np.ndarray) -> None:
+    with pytest.raises(ValueError, match="audio window"):
+        band_peak(bad, FS)
+
+
+def test_band_peak_refuses_a_window_too_short_to_resolve_the_band() -> None:
+    with pytest.raises(ValueError, match="no bin"):
+        band_peak(np.zeros(16), FS)
+
+
+def test_a_strike_rings_with_a_partial_in_band_and_decays() -> None:
+    synth = DrumSynth(SoundParams(room_noise=0.0, motor_noise_per_speed=0.0), np.random.default_rng(0))
+    synth.strike(0.0, 1.0)
+    blocks = [synth.block(N, np.zeros(2), np.zeros(2)) for _ in range(4)]
+    peaks = [band_peak(b, FS) for b in blocks]
+    assert peaks[0] > 0.05
+    assert all(b < a for a, b in itertools.pairwise(peaks))  # the head rings down
+    spectrum = np.abs(np.fft.rfft(blocks[0] * np.hanning(N)))
+    strongest = np.fft.rfftfreq(N, 1 / FS)[np.argmax(spectrum)]
+    assert 270.0 <= strongest <= 310.0
+
+
+def test_a_strike_lands_on_its_sample() -> None:
+    synth = DrumSynth(SoundParams(room_noise=0.0, motor_noise_per_speed=0.0), np.random.default_rng(0))
+    synth.strike(1000 / FS, 1.0)
+    block = synth.block(N, np.zeros(2), np.zeros(2))
+    assert not block[:1001].any()
+    assert block[1001] != 0.0
