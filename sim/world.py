@@ -113,15 +113,21 @@ class World:
     def time(self) -> float:
         return float(self.data.time)
 
-    def step(self, torque: np.ndarray | tuple[float, float]) -> list[ImpactEvent]:
-        """Hold `torque` (N m, clamped to the limit) for one control period; return new impacts."""
+    def step(
+        self, torque: np.ndarray | tuple[float, float], substeps: int | None = None
+    ) -> list[ImpactEvent]:
+        """Hold `torque` (N m, clamped to the limit) for one control period; return new impacts.
+
+        `substeps` physics steps instead of a whole period let a device twin run its own,
+        faster loop (a servo's position PID) against the same world.
+        """
         lim = self.params.torque_limit
         u = np.clip(np.asarray(torque, dtype=float), -lim, lim)
         if not np.all(np.isfinite(u)) or u.shape != (2,):
             raise ValueError(f"torque must be two finite numbers, got {torque!r}")
         first = len(self.impacts)
         self.data.ctrl[:] = u
-        for _ in range(self.params.substeps):
+        for _ in range(self.params.substeps if substeps is None else substeps):
             self._qvel_prev[:] = self.data.qvel
             mujoco.mj_step(self.model, self.data)
             if self.data.ncon or self._touching:
