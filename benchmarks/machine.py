@@ -5,9 +5,8 @@ from __future__ import annotations
 import os
 import platform
 import sys
-from importlib.metadata import PackageNotFoundError, version
 
-PACKAGES = ("dtxd", "mujoco", "numpy", "scipy", "torch", "opencv-python-headless", "eclipse-zenoh")
+from dtxd.versions import versions
 
 
 def _cpu_model() -> str:
@@ -21,13 +20,6 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def _version(pkg: str) -> str | None:
-    try:
-        return version(pkg)
-    except PackageNotFoundError:
-        return None
-
-
 def describe() -> dict:
     """Machine, versions and command line of this process."""
     return {
@@ -38,6 +30,6 @@ def describe() -> dict:
             "python": sys.version.split()[0],
             "mujoco_gl": os.environ.get("MUJOCO_GL", "osmesa (sim.world default)"),
         },
-        "versions": {p: _version(p) for p in PACKAGES},
+        "versions": versions(),
         "command": " ".join([os.path.basename(sys.executable), *sys.orig_argv[1:]]),
     }

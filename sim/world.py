@@ -7,6 +7,7 @@ reach it through this API; nothing here knows about Dynamixel packets or RealSen
 from __future__ import annotations
 
 import os
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,7 +104,7 @@ class World:
         self._last_touch = -np.inf
 
     def close(self) -> None:
-        """Release the offscreen renderer (its GL context is not freed reliably at exit)."""
+        """Release the offscreen renderer now rather than at exit."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -190,8 +191,21 @@ class World:
         cam = self.params.camera
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, cam.height, cam.width)
+            # Free the GL context before interpreter teardown, when OSMesa can no longer do it.
+            weakref.finalize(self, self._renderer.close)
         self._renderer.update_scene(self.data, camera="d435")
         return self._renderer.render()
+
+    def render_background(self) -> np.ndarray:
+        """The D435's view of the empty scene (arm and stick hidden), for background subtraction."""
+        m = self.model
+        arm = m.body_rootid[m.geom_bodyid] == m.body("shoulder").id
+        saved = m.geom_rgba[arm].copy()
+        m.geom_rgba[arm, 3] = 0.0
+        try:
+            return self.render().copy()
+        finally:
+            m.geom_rgba[arm] = saved
 
     def ground_truth(self) -> GroundTruth:
         """Real tip, rigid-kinematics tip, mallet and bending angles, for tests and plots."""

@@ -1,0 +1,112 @@
+"""Real-time control by DTXNET (paper Sec. II-D): one period of the optimisation, steps a-f.
+
+a. h(0) = f_init(s_init(t)).
+b. Candidates: the previous optimised sequence shifted by one step (its last command
+   repeated), and N1 - 1 constant sequences splitting [u_min, u_max] evenly.
+c. Roll each out T_control steps, predicting o only (f_robot is skipped).
+d. L_control = L_o between the target sequence and the predicted o(1..T_control).
+e. For the best candidate, g = dL_control/du by backpropagation through time (eq. opt):
+   u - gamma g / |g| for N2 values of gamma splitting [0, gamma_max]; roll out, keep the best.
+f. Send u_opt(i=1): u_opt(i=0) is already being applied while this period computes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dtxd.dtxnet.checkpoint import Checkpoint
+from dtxd.dtxnet.train import task_loss
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The paper's control parameters (Sec. III-B); T_control may differ from T_train."""
+
+    T_control: int = 8
+    N1: int = 5
+    N2: int = 5
+    gamma_max: float = 0.3
+    u_min: float = -0.3  # N m, every motor
+    u_max: float = 0.3  # N m
+    alpha: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.T_control < 2:
+            raise ValueError(f"T_control must be >= 2 (u_opt(i=1) is sent), got {self.T_control}")
+        if self.N1 < 2 or self.N2 < 1 or self.gamma_max < 0 or self.u_min >= self.u_max:
+            raise ValueError(f"bad control config: {self}")
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """The result of one period."""
+
+    u_send: np.ndarray  # (motors,) N m: u_opt(i=1)
+    u_seq: np.ndarray  # (T, motors): the whole optimised sequence
+    o_pred: np.ndarray  # (T,): predicted o(1..T) of u_seq
+    loss: float  # L_control of u_seq
+    gamma: float  # the step size that won (0: the gradient step did not help)
+
+
+class DTXNetController:
+    """Optimises the command sequence of one DTXNET, period after period."""
+
+    def __init__(self, checkpoint: Checkpoint, config: ControlConfig | None = None) -> None:
+        self.checkpoint = checkpoint
+        self.model = checkpoint.model
+        self.config = config or ControlConfig()
+        c = self.config
+        motors = self.model.config.command_dim
+        levels = torch.linspace(c.u_min, c.u_max, c.N1 - 1)
+        self._constants = levels[:, None, None].expand(c.N1 - 1, c.T_control, motors)
+        self._gammas = torch.linspace(0.0, c.gamma_max, c.N2)[:, None, None]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous sequence (start of a run)."""
+        self._previous = torch.zeros(self.config.T_control, self.model.config.command_dim)
+
+    def _h0(self, joints: np.ndarray | None, image: np.ndarray | None) -> torch.Tensor:
+        m = self.model.config
+        j = None
+        if m.uses_joints:
+            j = torch.as_tensor(self.checkpoint.normalisation.apply(np.asarray(joints)), dtype=torch.float32)[None]
+        im = torch.as_tensor(image, dtype=torch.float32)[None] if m.uses_image else None
+        return self.model.init_state(j, im)
+
+    def _losses(self, h0: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        o = self.model.rollout(h0.expand(len(u), -1), u).o[..., 0]  # (batch, T)
+        return task_loss(o, target, self.config.alpha, dim=1), o
+
+    def step(self, joints: np.ndarray | None, image: np.ndarray | None, target: np.ndarray) -> ControlStep:
+        """One period: the measured robot state, the target o(1..T_control) -> the command to send."""
+        c = self.config
+        goal = torch.as_tensor(np.asarray(target, dtype=np.float32))
+        if goal.shape != (c.T_control,):
+            raise ValueError(f"target must have T_control = {c.T_control} values, got shape {tuple(goal.shape)}")
+        with torch.no_grad():
+            h0 = self._h0(joints, image)  # (a)
+        shifted = torch.cat([self._previous[1:], self._previous[-1:]])  # (b)
+        candidates = torch.cat([shifted[None], self._constants]).requires_grad_(True)
+        losses, _ = self._losses(h0, candidates, goal)  # (c), (d)
+        best = int(torch.argmin(losses))
+        (g,) = torch.autograd.grad(losses[best], candidates)  # (e) BPTT
+        g = g[best]
+        norm = g.norm()
+        u_best = candidates[best].detach()
+        direction = g / norm if norm > 0 else torch.zeros_like(g)
+        with torch.no_grad():
+            refined = (u_best[None] - self._gammas * direction[None]).clamp(c.u_min, c.u_max)
+            r_losses, r_o = self._losses(h0, refined, goal)
+        k = int(torch.argmin(r_losses))
+        self._previous = refined[k]
+        return ControlStep(
+            u_send=refined[k, 1].numpy().copy(),  # (f)
+            u_seq=refined[k].numpy().copy(),
+            o_pred=r_o[k].numpy().copy(),
+            loss=float(r_losses[k]),
+            gamma=float(self._gammas[k]),
+        )

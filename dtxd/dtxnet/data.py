@@ -1,0 +1,102 @@
+"""Training windows from recorded runs (paper Sec. II-C): s_init(t), u(t..t+T-1) -> s, o(t+1..t+T)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dtxd.dataset import Run
+from dtxd.perception.task import SoundCalibration
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Joint-state mean and std, fitted on the training split only."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, joints: np.ndarray) -> Normalisation:
+        return cls(joints.mean(axis=0), np.maximum(joints.std(axis=0), 1e-6))
+
+    def apply(self, joints: np.ndarray) -> np.ndarray:
+        return (joints - self.mean) / self.std
+
+    def invert(self, joints: np.ndarray) -> np.ndarray:
+        return joints * self.std + self.mean
+
+    def as_dict(self) -> dict:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalisation:
+        return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
+
+
+@dataclass
+class Windows:
+    """All runs as flat tensors, and the start steps of the train and validation windows."""
+
+    joints: torch.Tensor  # (N, 6) normalised
+    image: torch.Tensor  # (N, 3, 64, 64): mask, flow x, flow y
+    mask: torch.Tensor  # (N, 1, 64, 64): the image DTXNET predicts
+    u: torch.Tensor  # (N, 2)
+    o: torch.Tensor  # (N, 1)
+    train: np.ndarray  # start steps of training windows
+    val: np.ndarray  # start steps of validation windows
+    horizon: int
+    normalisation: Normalisation
+
+    def batch(self, starts: np.ndarray) -> dict[str, torch.Tensor]:
+        """Inputs at t and targets over t+1..t+T for each start step t."""
+        steps = torch.as_tensor(starts)[:, None] + torch.arange(self.horizon + 1)[None, :]  # (B, T+1)
+        return {
+            "joints": self.joints[steps[:, 0]],
+            "image": self.image[steps[:, 0]],
+            "u": self.u[steps[:, :-1]],
+            "target_joints": self.joints[steps[:, 1:]],
+            "target_mask": self.mask[steps[:, 1:]],
+            "target_o": self.o[steps[:, 1:]],
+        }
+
+
+def split_windows(runs: list[Run], horizon: int, calibration: SoundCalibration, train_fraction: float) -> Windows:
+    """Concatenate runs; per run, the first `train_fraction` by time trains, the rest validates.
+
+    No window crosses the split or the boundary between two runs.
+    """
+    joints, masks, flows, u, o, train, val, train_rows = [], [], [], [], [], [], [], []
+    offset = 0
+    for run in runs:
+        n = run.n_steps
+        split = round(n * train_fraction)
+        if split < horizon + 1 or n - split < horizon + 1:
+            raise ValueError(f"{run.path}: {n} steps are too few for windows of {horizon} on both sides of the split")
+        a = run.arrays
+        joints.append(run.joint_state.astype(np.float32))
+        masks.append(a["image"])
+        flows.append(a["flow"])
+        u.append(a["command"].astype(np.float32))
+        o.append(calibration.task_state(a["v"]).astype(np.float32))
+        train.append(offset + np.arange(0, split - horizon))
+        val.append(offset + np.arange(split, n - horizon))
+        train_rows.append(offset + np.arange(split))
+        offset += n
+    all_joints = np.concatenate(joints)
+    norm = Normalisation.fit(all_joints[np.concatenate(train_rows)])
+    mask = torch.from_numpy(np.concatenate(masks)).float()[:, None]
+    flow = torch.from_numpy(np.concatenate(flows).astype(np.float32))
+    return Windows(
+        joints=torch.from_numpy(norm.apply(all_joints).astype(np.float32)),
+        image=torch.cat([mask, flow], dim=1),
+        mask=mask,
+        u=torch.from_numpy(np.concatenate(u)),
+        o=torch.from_numpy(np.concatenate(o))[:, None],
+        train=np.concatenate(train),
+        val=np.concatenate(val),
+        horizon=horizon,
+        normalisation=norm,
+    )

@@ -1,0 +1,125 @@
+"""The DTXNET network of the paper (Sec. II-A, II-E-3), in its six types.
+
+    h(0)   = f_init(s_init(t))          (eq. init)
+    h(i+1) = f_update([h(i); u(i)])     (eq. update)  LSTM, cell c(0) = 0
+    s(i+1) = f_robot(h(i+1))            (eq. state)   "+" types, training only
+    o(i+1) = f_task(h(i+1))             (eq. out)
+
+Type "1" uses the Joint State, "2" the image, "3" both; "+" also predicts the robot state.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+TYPES = ("1-", "2-", "3-", "1+", "2+", "3+")
+CHANNELS = (3, 4, 8, 16, 32, 64)  # image in (mask, flow x, flow y) -> 64 x 2 x 2 = 256
+IMAGE_SIZE = 64
+
+
+@dataclass(frozen=True)
+class DTXNetConfig:
+    """Shape of one DTXNET: its type and sizes (the paper's values by default)."""
+
+    type: str = "3+"
+    joint_dim: int = 6  # angle, velocity and torque of 2 motors
+    command_dim: int = 2  # torque of 2 motors
+    hidden: int = 128
+    task_dim: int = 1
+
+    def __post_init__(self) -> None:
+        if self.type not in TYPES:
+            raise ValueError(f"DTXNET type must be one of {', '.join(TYPES)}, got {self.type!r}")
+
+    @property
+    def uses_joints(self) -> bool:
+        return self.type[0] in "13"
+
+    @property
+    def uses_image(self) -> bool:
+        return self.type[0] in "23"
+
+    @property
+    def predicts_state(self) -> bool:
+        return self.type[1] == "+"
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _encoder() -> nn.Sequential:
+    """3x64x64 -> 256: five 3x3 stride-2 convolutions, each with BatchNorm and ReLU."""
+    layers: list[nn.Module] = []
+    for cin, cout in itertools.pairwise(CHANNELS):
+        layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.BatchNorm2d(cout), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Flatten())
+
+
+def _decoder(hidden: int) -> nn.Sequential:
+    """h -> 1x64x64: the encoder mirrored, the last layer with Sigmoid and no BatchNorm."""
+    chans = (CHANNELS[-1], *reversed(CHANNELS[1:-1]), 1)  # 64, 32, 16, 8, 4, 1
+    layers: list[nn.Module] = [nn.Linear(hidden, CHANNELS[-1] * 4), nn.Unflatten(1, (CHANNELS[-1], 2, 2))]
+    for k, (cin, cout) in enumerate(itertools.pairwise(chans)):
+        layers.append(nn.ConvTranspose2d(cin, cout, 3, stride=2, padding=1, output_padding=1))
+        layers += [nn.Sigmoid()] if k == len(chans) - 2 else [nn.BatchNorm2d(cout), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+@dataclass
+class Prediction:
+    """Outputs of one unrolled DTXNET: o(1..T), and s(1..T) for the "+" types."""
+
+    o: torch.Tensor  # (B, T, task_dim)
+    joints: torch.Tensor | None = None  # (B, T, joint_dim), normalised
+    image: torch.Tensor | None = None  # (B, T, 1, 64, 64)
+
+
+class DTXNet(nn.Module):
+    """One DTXNET of a given type."""
+
+    def __init__(self, config: DTXNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        c = config
+        self.encoder = _encoder() if c.uses_image else None
+        init_in = (c.joint_dim if c.uses_joints else 0) + (4 * CHANNELS[-1] if c.uses_image else 0)
+        self.f_init = nn.Linear(init_in, c.hidden)
+        self.u_embed = nn.Linear(c.command_dim, c.hidden)
+        self.f_update = nn.LSTMCell(c.hidden, c.hidden)
+        self.f_task = nn.Linear(c.hidden, c.task_dim)
+        self.f_robot_joints = nn.Linear(c.hidden, c.joint_dim) if c.predicts_state and c.uses_joints else None
+        self.f_robot_image = _decoder(c.hidden) if c.predicts_state and c.uses_image else None
+
+    def init_state(self, joints: torch.Tensor | None, image: torch.Tensor | None) -> torch.Tensor:
+        """h(0) = f_init(s_init(t)) (eq. init); tanh keeps it in the LSTM's hidden range."""
+        parts = []
+        if self.config.uses_joints:
+            parts.append(joints)
+        if self.config.uses_image:
+            parts.append(self.encoder(image))
+        return torch.tanh(self.f_init(torch.cat(parts, dim=1)))
+
+    def rollout(self, h0: torch.Tensor, u: torch.Tensor, with_state: bool = False) -> Prediction:
+        """Unroll over u(0..T-1) (B, T, command_dim) from h(0); f_robot only if `with_state`."""
+        h, c = h0, torch.zeros_like(h0)
+        hs = []
+        for i in range(u.shape[1]):
+            h, c = self.f_update(self.u_embed(u[:, i]), (h, c))  # (eq. update)
+            hs.append(h)
+        hidden = torch.stack(hs, dim=1)  # (B, T, hidden)
+        pred = Prediction(o=self.f_task(hidden))  # (eq. out)
+        if with_state and self.f_robot_joints is not None:
+            pred.joints = self.f_robot_joints(hidden)  # (eq. state)
+        if with_state and self.f_robot_image is not None:
+            b, t, _ = hidden.shape
+            image = self.f_robot_image(hidden.reshape(b * t, -1))
+            pred.image = image.reshape(b, t, 1, IMAGE_SIZE, IMAGE_SIZE)
+        return pred
+
+    def forward(self, joints: torch.Tensor | None, image: torch.Tensor | None, u: torch.Tensor) -> Prediction:
+        """The training-time forward: h(0) from s_init, then o and (for "+" types) s over T steps."""
+        return self.rollout(self.init_state(joints, image), u, with_state=True)

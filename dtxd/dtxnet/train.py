@@ -1,0 +1,164 @@
+"""Training of DTXNET (paper Sec. II-C, II-E-5): L_train = w_j L_j + w_i L_i + w_o L_o, Adam."""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from dtxd.dtxnet.data import Windows
+from dtxd.dtxnet.model import DTXNet, DTXNetConfig, Prediction
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The paper's training settings (Sec. III-B), plus what it leaves open (batch, lr)."""
+
+    T_train: int = 8  # steps unrolled per window (>= T_control)
+    w_j: float = 1.0  # weight of L_j, the joint-state loss
+    w_i: float = 30.0  # weight of L_i, the image loss
+    w_o: float = 10.0  # weight of L_o, the task-state loss
+    alpha: float = 10.0  # weight of L_o on steps where the target o > 0
+    epochs: int = 100
+    train_fraction: float = 0.8  # first 80 % of each run by time trains, the rest validates
+    batch_size: int = 64  # not given in the paper
+    lr: float = 1e-3  # Adam's default; the paper names Adam only
+    seed: int = 0
+    threads: int = 2  # torch CPU threads: this machine's 2 cores
+
+    def __post_init__(self) -> None:
+        if self.T_train < 1 or self.epochs < 1 or self.batch_size < 1 or not 0 < self.train_fraction < 1:
+            raise ValueError(f"bad training config: {self}")
+
+
+def task_loss(o_pred: torch.Tensor, o_target: torch.Tensor, alpha: float, dim: int | None = None) -> torch.Tensor:
+    """L_o: alpha (o_target - o)^2 where o_target > 0, else (o_target - o)^2, averaged (eq. loss).
+
+    `dim` keeps the other dimensions: one loss per candidate sequence at control time.
+    """
+    weight = torch.where(o_target > 0, alpha, 1.0)
+    squared = weight * (o_target - o_pred) ** 2
+    return squared.mean() if dim is None else squared.mean(dim=dim)
+
+
+@dataclass
+class Losses:
+    """One evaluation of L_train and its parts (0 where a type has no such part)."""
+
+    L: float = 0.0
+    L_o: float = 0.0
+    L_j: float = 0.0
+    L_i: float = 0.0
+
+
+def _losses(pred: Prediction, b: dict[str, torch.Tensor], cfg: TrainConfig) -> tuple[torch.Tensor, Losses]:
+    L_o = task_loss(pred.o, b["target_o"], cfg.alpha)
+    L = cfg.w_o * L_o
+    parts = Losses(L_o=float(L_o))
+    if pred.joints is not None:
+        L_j = nn.functional.mse_loss(pred.joints, b["target_joints"])
+        L = L + cfg.w_j * L_j
+        parts.L_j = float(L_j)
+    if pred.image is not None:
+        L_i = nn.functional.mse_loss(pred.image, b["target_mask"])
+        L = L + cfg.w_i * L_i
+        parts.L_i = float(L_i)
+    parts.L = float(L)
+    return L, parts
+
+
+@dataclass
+class EpochRecord:
+    """Mean losses of one epoch on the training and the validation windows."""
+
+    epoch: int
+    train: Losses
+    val: Losses
+    seconds: float
+
+
+@dataclass
+class TrainResult:
+    """The kept model (lowest validation L_o) and the whole history."""
+
+    model: DTXNet
+    best_epoch: int
+    best_val_L_o: float
+    history: list[EpochRecord] = field(default_factory=list)
+    windows_per_second: float = 0.0
+
+    def history_dicts(self) -> list[dict]:
+        return [asdict(r) for r in self.history]
+
+
+def evaluate(model: DTXNet, windows: Windows, starts: np.ndarray, cfg: TrainConfig) -> Losses:
+    """Mean losses over the given windows, in eval mode (BatchNorm uses its running stats)."""
+    model.eval()
+    total, n = Losses(), 0
+    with torch.no_grad():
+        for i in range(0, len(starts), 256):
+            chunk = starts[i : i + 256]
+            b = windows.batch(chunk)
+            _, parts = _losses(model(b["joints"], b["image"], b["u"]), b, cfg)
+            for k in ("L", "L_o", "L_j", "L_i"):
+                setattr(total, k, getattr(total, k) + getattr(parts, k) * len(chunk))
+            n += len(chunk)
+    return Losses(**{k: v / n for k, v in asdict(total).items()})
+
+
+def train(
+    model_config: DTXNetConfig,
+    windows: Windows,
+    cfg: TrainConfig,
+    progress: Callable[[EpochRecord, TrainResult], None] | None = None,
+) -> TrainResult:
+    """Train one DTXNET for cfg.epochs; keep the epoch with the lowest validation L_o."""
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    model = DTXNet(model_config)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    result = TrainResult(model=model, best_epoch=-1, best_val_L_o=math.inf)
+    best_state = None
+    seen, busy = 0, 0.0
+    for epoch in range(1, cfg.epochs + 1):
+        t0 = time.perf_counter()
+        model.train()
+        order = rng.permutation(windows.train)
+        total, n = Losses(), 0
+        for i in range(0, len(order), cfg.batch_size):
+            chunk = order[i : i + cfg.batch_size]
+            if len(chunk) < 2:  # BatchNorm needs two samples
+                continue
+            b = windows.batch(chunk)
+            loss, parts = _losses(model(b["joints"], b["image"], b["u"]), b, cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            for k in ("L", "L_o", "L_j", "L_i"):
+                setattr(total, k, getattr(total, k) + getattr(parts, k) * len(chunk))
+            n += len(chunk)
+        busy += time.perf_counter() - t0
+        seen += n
+        train_losses = Losses(**{k: v / max(n, 1) for k, v in asdict(total).items()})
+        val_losses = evaluate(model, windows, windows.val, cfg)
+        record = EpochRecord(epoch, train_losses, val_losses, time.perf_counter() - t0)
+        result.history.append(record)
+        if val_losses.L_o < result.best_val_L_o:
+            result.best_val_L_o, result.best_epoch = val_losses.L_o, epoch
+            best_state = copy.deepcopy(model.state_dict())
+        if progress is not None:
+            progress(record, result)
+    model.load_state_dict(best_state)
+    model.eval()
+    result.windows_per_second = seen / busy if busy else 0.0
+    return result
