@@ -30,8 +30,11 @@ R = TypeVar("R")
 MODEL_XM430_W210 = 1030
 ADDR_RETURN_DELAY, ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE = 9, 11, 64
 ADDR_HARDWARE_ERROR, ADDR_BUS_WATCHDOG, ADDR_GOAL_CURRENT = 70, 98, 102
-ADDR_STATE, STATE_LEN = 120, 16  # Realtime Tick (120) .. Present Position (132..135)
-OFFSET_TICK, OFFSET_CURRENT, OFFSET_VELOCITY, OFFSET_POSITION = 0, 6, 8, 12
+# One read covers Bus Watchdog (98) .. Present Position (132..135): the watchdog byte shows an
+# expiry in the same transaction that reads the state.
+ADDR_STATE, STATE_LEN = 98, 38
+OFFSET_WATCHDOG, OFFSET_TICK, OFFSET_CURRENT, OFFSET_VELOCITY, OFFSET_POSITION = 0, 22, 28, 30, 34
+WATCHDOG_EXPIRED = 0xFF
 MODE_CURRENT = 0
 ALERT_BIT = 0x80
 HARDWARE_ERRORS = {
@@ -64,7 +67,7 @@ class XM430Config:
     torque_limit: float = 0.3  # N m: commands are clamped to +-this before conversion
     zero_position: int = 2048  # Present Position that reads as 0 rad
     return_delay_time: int = 0  # 2 us units; 0 keeps the bus cycle short
-    watchdog: int = 5  # Bus Watchdog, 20 ms units (100 ms): a silent master stops the arm
+    watchdog: int = 25  # Bus Watchdog, 20 ms units (500 ms): a silent master stops the arm
     retries: int = 3  # extra attempts after a timeout or a corrupt packet
 
     def __post_init__(self) -> None:
@@ -108,6 +111,7 @@ class XM430Driver(Driver):
         self._last_tick: int | None = None
         self.retried = 0  # transactions that needed a retry
         self.comm_errors = 0  # transactions that failed after all retries
+        self.watchdog_expiries = 0  # reads that found the servos stopped by their watchdog
 
     # -- threading -------------------------------------------------------------------------
     def _on_bus(self, fn: Callable[[], R]) -> R:
@@ -229,6 +233,15 @@ class XM430Driver(Driver):
         self._require_active()
         raw = self._cycle_step(lambda: self._transact("sync read", self._sync_read_once))
         cfg = self.config
+        expired = [i for i, r in zip(cfg.ids, raw, strict=True) if r[OFFSET_WATCHDOG] == WATCHDOG_EXPIRED]
+        if expired:
+            self.watchdog_expiries += 1
+            reason = (
+                f"servos {expired} on {cfg.port}: Bus Watchdog expired (no packet for "
+                f"{cfg.watchdog * 20} ms); they hold zero torque until rearm()"
+            )
+            self.fail(reason)
+            raise WatchdogExpired(reason)
         tick = _field(raw, OFFSET_TICK, 2, signed=False)
         cur = _field(raw, OFFSET_CURRENT, 2)
         vel = _field(raw, OFFSET_VELOCITY, 4)
@@ -350,6 +363,21 @@ class XM430Driver(Driver):
             )
 
     # -- maintenance -----------------------------------------------------------------------
+    def rearm(self) -> None:
+        """After a watchdog expiry: clear and re-arm every servo's watchdog (ERROR -> ACTIVE)."""
+        if self.state not in (State.ACTIVE, State.ERROR):
+            raise LifecycleError(f"{self.name}: rearm needs an active driver or one in error")
+
+        def rearm_all() -> None:
+            for dxl_id in self.config.ids:
+                self._write(dxl_id, ADDR_BUS_WATCHDOG, 1, 0)
+                self._write(dxl_id, ADDR_GOAL_CURRENT, 2, 0)
+                self._write(dxl_id, ADDR_BUS_WATCHDOG, 1, self.config.watchdog)
+
+        self._on_bus(rearm_all)
+        self._state = State.ACTIVE
+        self._error = None
+
     def hardware_errors(self) -> dict[int, int]:
         """Hardware Error Status of every servo, by ID (0 = healthy)."""
         return self._on_bus(lambda: {i: self._read1(i, ADDR_HARDWARE_ERROR) for i in self.config.ids})
@@ -419,6 +447,10 @@ def scan(ports: list[str], baudrates: tuple[int, ...] = SCAN_BAUDRATES) -> list[
         finally:
             port.closePort()
     return results
+
+
+class WatchdogExpired(DriverError):
+    """The servos stopped themselves: no packet reached them within the Bus Watchdog time."""
 
 
 class _Retry(Exception):

@@ -1,64 +1,244 @@
-"""The `dtxd` command line."""
+"""The `dtxd` command line: the daemon, data collection, training and tools."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import datetime
+import logging
 import sys
 from pathlib import Path
 
 from dtxd import __version__
+
+TYPES_ALL = ("1-", "2-", "3-", "1+", "2+", "3+")
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dtxd", description=__doc__)
     p.add_argument("--version", action="version", version=f"dtxd {__version__}")
     p.add_argument("--sim", action="store_true", help="shorthand for `dtxd run --sim`")
+    p.add_argument("--config", type=Path, help="TOML config file (default: built-in defaults)")
     sub = p.add_subparsers(dest="command")
-    run = sub.add_parser("run", help="run on the robot, or on the twin with --sim")
-    run.add_argument("--sim", action="store_true", help="run on the MuJoCo twin")
+
+    run = sub.add_parser("run", help="the daemon: on the robot, or on the twin with --sim")
+    run.add_argument("--sim", action="store_true", help="run on the MuJoCo twin, in real time")
+    run.add_argument("--pattern", choices=("constant", "random", "off"), help="target generator at start")
+    run.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM/Ctrl-C)")
+    for q in (run, p):
+        q.add_argument("--seed", type=int, default=0, help="seed of the twin's noise and of the random pattern")
+
+    demo = sub.add_parser("demo", help="scripted swing on the twin: strikes, band peaks, PNGs")
+    demo.add_argument("--out", type=Path, default=Path("dtxd-demo"), help="folder for PNG output")
+    demo.add_argument("--seed", type=int, default=0, help="world seed (noise)")
+
+    target = sub.add_parser("target", help="schedule a hit (client of a running daemon)")
+    target.add_argument("--volume", type=float, required=True, help="task state o of the hit, 0..2")
+    when = target.add_mutually_exclusive_group(required=True)
+    when.add_argument("--in", dest="in_", type=float, help="seconds from now")
+    when.add_argument("--at", type=float, help="UNIX time (s)")
+    pattern = sub.add_parser("pattern", help="switch the target generator (client)")
+    pattern.add_argument("name", choices=("constant", "random", "off"))
+    pattern.add_argument("--seed", type=int, default=0)
+    estop = sub.add_parser("estop", help="torque off until cleared (client)")
+    estop.add_argument("--clear", action="store_true", help="clear the e-stop")
+    sub.add_parser("status", help="the daemon's mode, model, health and counters (client)")
+    watch = sub.add_parser("watch", help="live view of targets, predictions, sound, commands, timing (client)")
+    watch.add_argument("--seconds", type=float, help="stop after this long")
+    for q in (target, pattern, estop, sub.choices["status"], watch):
+        q.add_argument("--robot", help="the daemon's robot id (default: the only one alive)")
+
     scan = sub.add_parser("scan", help="list serial ports and the Dynamixel servos on them")
     scan.add_argument("--port", action="append", default=[], help="port to scan (repeatable); default: all")
     scan.add_argument("--baud", type=int, action="append", default=[], help="baud rate (repeatable)")
-    demo = sub.add_parser("demo", help="scripted swing on the twin: strikes, band peaks, PNGs")
-    for q in (run, demo, p):
-        q.add_argument("--out", type=Path, default=Path("dtxd-demo"), help="folder for PNG output")
-        q.add_argument("--seed", type=int, default=0, help="world seed (noise)")
+
+    collect = sub.add_parser("collect", help="record random-torque babbling through the drivers")
+    collect.add_argument("--sim", action="store_true", help="on the twin (the world runs in real time)")
+    collect.add_argument("--steps", type=int, help="steps at 15 Hz (default [collect] steps = 4500)")
+    collect.add_argument("--seed", type=int, help="seed of the random walk and the twin (default [collect] seed)")
+    collect.add_argument("--out", type=Path, help="dataset path (default: <[collect] out>/babble-<time>.zarr)")
+
+    calibrate = sub.add_parser("calibrate", help="v_thre and v_ref from recorded runs, into the config file")
+    calibrate.add_argument("datasets", type=Path, nargs="+")
+    calibrate.add_argument("--write", type=Path, help="TOML file to store them in (default: --config)")
+
+    train = sub.add_parser("train", help="train DTXNET types on recorded runs")
+    train.add_argument("datasets", type=Path, nargs="+", help="one or more .zarr runs")
+    train.add_argument("--type", default="3+", help="1-, 2-, 3-, 1+, 2+, 3+ or all (default 3+)")
+    train.add_argument("--epochs", type=int, help="default [train] epochs = 100")
+    train.add_argument("--seed", type=int, help="default [train] seed")
+    train.add_argument("--out", type=Path, default=Path("models"), help="checkpoints and report (default models/)")
+    train.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = _parser().parse_args(argv)
-    if args.command == "scan":
-        return _scan(args.port, args.baud)
-    if args.command == "demo":
-        from dtxd import demo
+    from drivers.base import DriverError
+    from dtxd.client import ClientError
+    from dtxd.config import ConfigError
+    from dtxd.dataset import DatasetError
+    from dtxd.dtxnet.checkpoint import CheckpointError
 
-        return demo.main(args.out, args.seed)
+    try:
+        return _dispatch(args)
+    except (ConfigError, DatasetError, CheckpointError, DriverError, ClientError, ValueError) as exc:
+        print(f"dtxd: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dtxd: interrupted", file=sys.stderr)
+        return 130
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    handlers = {
+        "scan": _scan,
+        "demo": _demo,
+        "collect": _collect,
+        "calibrate": _calibrate,
+        "train": _train,
+        "target": _client,
+        "pattern": _client,
+        "estop": _client,
+        "status": _client,
+        "watch": _client,
+    }
+    if args.command in handlers:
+        return handlers[args.command](args)
     if args.command == "run" or args.sim:
-        if not args.sim:
-            print("dtxd: the daemon on real hardware is not built yet; use --sim", file=sys.stderr)
-            return 2
-        from dtxd import demo
-
-        print(
-            "dtxd --sim: the daemon (state cache, DTXNET control, Zenoh) is not built yet;\n"
-            "running the twin's scripted swing demo instead (`dtxd demo`).",
-            file=sys.stderr,
-        )
-        return demo.main(args.out, args.seed)
+        return _run(args)
     _parser().print_help()
     return 2
 
 
-def _scan(ports: list[str], bauds: list[int]) -> int:
+def _load_config(args: argparse.Namespace):
+    from dtxd import config
+
+    return config.load(args.config)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from dtxd.daemon import Daemon, ModeFilter
+
+    cfg = _load_config(args)
+    if getattr(args, "pattern", None):
+        cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern=args.pattern))
+    daemon = Daemon(cfg, sim=args.sim, seed=args.seed)
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(ModeFilter(daemon))
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s [%(robot)s %(mode)s] %(name)s: %(message)s"))
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        if getattr(args, "seconds", None):
+            loop.call_later(args.seconds, stop.set)
+        await daemon.run(stop)
+
+    asyncio.run(main())
+    return 0
+
+
+def _client(args: argparse.Namespace) -> int:
+    import json
+
+    from dtxd import client
+
+    zcfg = _load_config(args).zenoh
+    if args.command == "watch":
+        client.watch(zcfg, args.robot, seconds=args.seconds)
+        return 0
+    key, doc = {
+        "target": lambda: (
+            "cmd/target",
+            {"volume": args.volume, **({"in": args.in_} if args.in_ is not None else {"at": args.at})},
+        ),
+        "pattern": lambda: ("cmd/pattern", {"pattern": args.name, "seed": args.seed}),
+        "estop": lambda: ("cmd/estop", {"estop": not args.clear}),
+        "status": lambda: ("status", None),
+    }[args.command]()
+    print(json.dumps(client.request(zcfg, args.robot, key, doc), indent=2))
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from dtxd import demo
+
+    return demo.main(args.out, args.seed)
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from dtxd.collect import collect, print_progress
+
+    cfg = _load_config(args)
+    if args.seed is not None:
+        cfg = dataclasses.replace(cfg, collect=dataclasses.replace(cfg.collect, seed=args.seed))
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = args.out or Path(cfg.collect.out) / f"babble-{'sim-' if args.sim else ''}{stamp}.zarr"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    collect(cfg, out, sim=args.sim, steps=args.steps, progress=print_progress)
+    print(out)
+    return 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from dtxd.config import store_calibration
+    from dtxd.dataset import open_run
+    from dtxd.perception.task import calibrate
+
+    target = args.write or args.config
+    if target is None:
+        raise ValueError("give --config FILE or --write FILE: the calibration is stored in a config file")
+    cal = calibrate(np.concatenate([open_run(p).arrays["v"] for p in args.datasets]))
+    store_calibration(target, cal)
+    print(f"v_thre = {cal.v_thre:.6g}, v_ref = {cal.v_ref:.6g} -> [sound] of {target}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from dtxd.dtxnet.pipeline import train_types
+
+    cfg = _load_config(args)
+    types = list(TYPES_ALL) if args.type == "all" else [args.type]
+    bad = [t for t in types if t not in TYPES_ALL]
+    if bad:
+        raise ValueError(f"--type must be one of {', '.join(TYPES_ALL)} or all, got {args.type}")
+    if args.device != "cpu":
+        raise ValueError(f"--device {args.device}: training runs on the CPU in this version")
+    train_cfg = cfg.train
+    for key in ("epochs", "seed"):
+        if getattr(args, key) is not None:
+            train_cfg = dataclasses.replace(train_cfg, **{key: getattr(args, key)})
+    calibration = cfg.sound.calibration()
+    if calibration is None:
+        raise ValueError("no sound calibration in the config: run `dtxd calibrate DATASET --config FILE` first")
+    torch.set_num_threads(train_cfg.threads)
+    summary = train_types(args.datasets, types, args.out, train_cfg, calibration, cfg.image)
+    for kind, s in summary.items():
+        print(f"{kind}: lowest validation L_o {s['best_val_L_o']:.4f} at epoch {s['best_epoch']}")
+    print(f"report: {args.out / 'report.md'}")
+    return 0
+
+
+def _scan(args: argparse.Namespace) -> int:
     from drivers.xm430 import SCAN_BAUDRATES, list_serial_ports, scan
 
-    ports = ports or list_serial_ports()
+    ports = args.port or list_serial_ports()
     if not ports:
         print("no serial ports found (is the U2D2 plugged in? pass --port for a pty)", file=sys.stderr)
         return 1
     print(f"scanning {', '.join(ports)} ...", file=sys.stderr)
-    results = scan(ports, tuple(bauds) or SCAN_BAUDRATES)
+    results = scan(ports, tuple(args.baud) or SCAN_BAUDRATES)
     for r in results:
         servos = ", ".join(f"ID {i} (model {m})" for i, m in sorted(r.servos.items()))
         print(f"{r.port} at {r.baudrate} bit/s: {servos}")

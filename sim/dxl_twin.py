@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import math
 import os
 import pty
@@ -33,6 +34,7 @@ TORQUE_CONSTANT = 3.0 / 2.3  # N m/A, the XM430-W210's stall ratio at 12 V
 CURRENT_UNIT = 2.69e-3  # A per Goal/Present Current unit
 VELOCITY_UNIT = 0.229 * 2.0 * math.pi / 60.0  # rad/s per Present Velocity unit
 PULSES_PER_REV = 4096
+log = logging.getLogger(__name__)
 CENTRE = 2048  # Present Position of a joint angle of 0
 PWM_FULL = 885
 WATCHDOG_UNIT = 0.020  # s per Bus Watchdog unit
@@ -62,14 +64,8 @@ class ServoTwin:
 
     def set(self, name: str, value: int) -> None:
         f = BY_NAME[name]
-        lo, hi = (
-            (-(1 << (8 * f.size - 1)), (1 << (8 * f.size - 1)) - 1)
-            if f.signed
-            else (0, (1 << 8 * f.size) - 1)
-        )
-        self.table[f.addr : f.addr + f.size] = int(min(max(value, lo), hi)).to_bytes(
-            f.size, "little", signed=f.signed
-        )
+        lo, hi = (-(1 << (8 * f.size - 1)), (1 << (8 * f.size - 1)) - 1) if f.signed else (0, (1 << 8 * f.size) - 1)
+        self.table[f.addr : f.addr + f.size] = int(min(max(value, lo), hi)).to_bytes(f.size, "little", signed=f.signed)
 
     def reset_ram(self, eeprom: bool = False) -> None:
         """Power-on values of the RAM area (and of the EEPROM area too, for a factory reset)."""
@@ -290,7 +286,10 @@ class DxlBusTwin:
                 return
             for packet in self._parser.feed(data):
                 self.packets += 1
-                self._dispatch(packet)
+                try:
+                    self._dispatch(packet)
+                except Exception:  # a servo that crashed would be a twin bug: say so, keep serving
+                    log.exception("servo twin on %s: packet %s failed", self.port, packet)
 
     def _present(self, dxl_id: int) -> ServoTwin | None:
         if dxl_id in self.faults.removed:

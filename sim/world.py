@@ -69,9 +69,7 @@ class World:
         m = self.model
         self._motor_q = np.array([m.joint(n).qposadr[0] for n in MOTORS])
         self._motor_v = np.array([m.joint(n).dofadr[0] for n in MOTORS])
-        self._flex_q = np.array(
-            [m.joint(j).qposadr[0] for j in range(m.njnt) if m.joint(j).name.startswith("link")]
-        )
+        self._flex_q = np.array([m.joint(j).qposadr[0] for j in range(m.njnt) if m.joint(j).name.startswith("link")])
         self._head = m.geom("head").id
         self._stick = {m.geom(n).id for n in STICK_GEOMS}
         self._jacp = np.zeros((3, m.nv))
@@ -114,9 +112,7 @@ class World:
     def time(self) -> float:
         return float(self.data.time)
 
-    def step(
-        self, torque: np.ndarray | tuple[float, float], substeps: int | None = None
-    ) -> list[ImpactEvent]:
+    def step(self, torque: np.ndarray | tuple[float, float], substeps: int | None = None) -> list[ImpactEvent]:
         """Hold `torque` (N m, clamped to the limit) for one control period; return new impacts.
 
         `substeps` physics steps instead of a whole period let a device twin run its own,
@@ -212,9 +208,7 @@ class World:
         d = self.data
         q1, q2 = d.qpos[self._motor_q]
         l1, l2 = self.params.link1.length, self.params.link2.length
-        rigid = np.array(
-            [l1 * np.cos(q1) + l2 * np.cos(q1 + q2), l1 * np.sin(q1) + l2 * np.sin(q1 + q2), 0.0]
-        )
+        rigid = np.array([l1 * np.cos(q1) + l2 * np.cos(q1 + q2), l1 * np.sin(q1) + l2 * np.sin(q1 + q2), 0.0])
         return GroundTruth(
             tip=d.site("tip").xpos.copy(),
             rigid_tip=rigid,

@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
 import pytest
+import zarr
 
 from sim.world import World
 
@@ -12,3 +20,32 @@ def world():
     w = World(seed=0)
     yield w
     w.close()
+
+
+KILL_AT = 600  # steps: 40 s of babbling at 15 Hz
+
+
+@pytest.fixture(scope="session")
+def killed_run(tmp_path_factory) -> tuple[Path, int]:
+    """A run of `dtxd collect --sim` killed with SIGKILL; its path and the steps flushed before."""
+    folder = tmp_path_factory.mktemp("collect")
+    path, log = folder / "babble.zarr", folder / "collect.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dtxd.cli", "collect", "--sim", "--steps", "4500", "--out", str(path)],
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+    deadline = time.monotonic() + 120
+    flushed = 0
+    try:
+        while flushed < KILL_AT and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.5)
+            if (path / "zarr.json").exists():
+                flushed = int(zarr.open_group(str(path), mode="r").attrs.get("n_steps", 0))
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    assert flushed >= KILL_AT, f"collection stopped early (rc {proc.returncode}): {log.read_text()[-2000:]}"
+    return path, flushed

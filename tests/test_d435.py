@@ -44,8 +44,12 @@ def twin() -> RealSenseTwin:
 
 
 def started(twin: RealSenseTwin, config: D435Config | None = None) -> tuple[D435Driver, Collector]:
-    """A driver on the twin, configured and active, with a collecting listener."""
-    driver = D435Driver(config, device=twin.device)
+    """A driver on the twin, configured and active, with a collecting listener.
+
+    The default queue holds 32 frames, so that on a busy machine no test but the overflow test
+    loses a frame to a delivery thread that is scheduled late.
+    """
+    driver = D435Driver(config or D435Config(queue_size=32), device=twin.device)
     collector = Collector()
     driver.add_listener(collector)
     driver.configure()
@@ -106,8 +110,9 @@ def test_twin_advertises_the_d435_colour_stream(twin: RealSenseTwin) -> None:
 def test_frame_number_gaps_count_as_drops(twin: RealSenseTwin) -> None:
     driver, got = started(twin)
     try:
-        for n in (0, 1, 2, 5, 6, 10):
+        for k, n in enumerate((0, 1, 2, 5, 6, 10)):
             twin.push(blank(n), n / 30.0, frame_number=n)
+            got.wait_for(k + 1)  # one at a time: a busy machine must not overflow the queue
         samples = got.wait_for(6)
     finally:
         driver.close()
@@ -204,9 +209,7 @@ def test_no_camera_attached_is_a_clear_error() -> None:
 
 def test_an_unsupported_stream_names_what_was_asked_and_what_is_offered(twin: RealSenseTwin) -> None:
     driver = D435Driver(D435Config(fps=60), device=twin.device)
-    with pytest.raises(
-        DriverError, match=r"twin-d435.*no 640x480 rgb8 @ 60 fps.*offers: 640x480 rgb8 @ 30 fps"
-    ):
+    with pytest.raises(DriverError, match=r"twin-d435.*no 640x480 rgb8 @ 60 fps.*offers: 640x480 rgb8 @ 30 fps"):
         driver.configure()
     driver.close()
 

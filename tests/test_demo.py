@@ -1,4 +1,4 @@
-"""`dtxd --sim` (the twin's scripted swing until the daemon lands): strikes, sound and PNGs."""
+"""`dtxd demo`: the twin's scripted swing, its strikes, sound and PNGs."""
 
 from __future__ import annotations
 
@@ -23,10 +23,9 @@ def test_each_strike_is_louder_than_the_last() -> None:
     assert loudest[0] > world.params.sound.detection_threshold
 
 
-def test_dtxd_sim_prints_strikes_and_saves_the_camera_strip(tmp_path: Path, capsys) -> None:
-    assert main(["--sim", "--out", str(tmp_path)]) == 0
+def test_dtxd_demo_prints_strikes_and_saves_the_camera_strip(tmp_path: Path, capsys) -> None:
+    assert main(["demo", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr()
-    assert "not built yet" in out.err  # it says honestly what it runs
     assert "band peak" in out.out
     strip = cv2.imread(str(tmp_path / "camera_strip.png"))
     assert strip.shape == (480, 1600, 3)
@@ -34,6 +33,8 @@ def test_dtxd_sim_prints_strikes_and_saves_the_camera_strip(tmp_path: Path, caps
     assert (tmp_path / "sound.png").stat().st_size > 10_000
 
 
-def test_real_hardware_run_is_refused_with_a_reason(capsys) -> None:
-    assert main(["run"]) == 2
-    assert "--sim" in capsys.readouterr().err
+def test_a_run_without_its_model_names_the_missing_checkpoint(tmp_path: Path, capsys) -> None:
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text(f'[daemon]\nmodel = "{tmp_path / "none.pt"}"\n')
+    assert main(["--config", str(cfg), "run", "--sim"]) == 2
+    assert "no checkpoint at" in capsys.readouterr().err

@@ -114,12 +114,7 @@ def test_sync_read_answers_in_list_order_with_stuffed_data(raw_bus) -> None:
 
 def test_sync_write_changes_every_listed_servo_without_a_reply(raw_bus) -> None:
     bus, fd = raw_bus
-    body = (
-        bytes([102, 0, 2, 0, 1])
-        + (-40).to_bytes(2, "little", signed=True)
-        + bytes([2])
-        + (55).to_bytes(2, "little")
-    )
+    body = bytes([102, 0, 2, 0, 1]) + (-40).to_bytes(2, "little", signed=True) + bytes([2]) + (55).to_bytes(2, "little")
     assert _transact(fd, p.instruction_packet(0xFE, p.SYNC_WRITE, body), timeout=0.1) == []
     assert (bus.servo(1).get("goal_current"), bus.servo(2).get("goal_current")) == (-40, 55)
 

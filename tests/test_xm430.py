@@ -12,7 +12,7 @@ import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
 from drivers.base import CommError, DeviceNotFound, HardwareFault, State
-from drivers.xm430 import XM430Config, XM430Driver, scan
+from drivers.xm430 import WatchdogExpired, XM430Config, XM430Driver, scan
 from sim.dxl_twin import BusPhysics, DxlBusTwin
 from sim.params import WorldParams
 from sim.world import World
@@ -51,7 +51,7 @@ def test_activation_sets_current_mode_watchdog_and_torque(bus, driver) -> None:
         s = bus.servo(dxl_id)
         assert s.get("operating_mode") == 0
         assert s.get("return_delay_time") == 0
-        assert s.get("bus_watchdog") == 5
+        assert s.get("bus_watchdog") == 25  # 500 ms
         assert s.get("goal_current") == 0  # not the Current Limit that the mode change left
         assert s.get("torque_enable") == 1
 
@@ -159,16 +159,27 @@ def test_a_wrong_port_path_is_a_clear_error() -> None:
     assert d.state is State.FINALIZED
 
 
-def test_the_watchdog_stops_a_servo_whose_master_fell_silent(bus, physics, driver) -> None:
-    driver.write((0.2, 0.2))
-    _flush(driver)
-    assert np.all(bus.torques(np.zeros(2), 0.001) > 0.1)
-    time.sleep(0.3)  # 100 ms watchdog
-    assert bus.servo(1).get("bus_watchdog") == 0xFF
-    np.testing.assert_allclose(bus.torques(np.zeros(2), 0.001), 0.0)
-    driver.deactivate()
-    driver.activate()  # re-arms the watchdog
-    assert bus.servo(1).get("bus_watchdog") == 5
+def test_the_watchdog_stops_a_servo_whose_master_fell_silent(bus, physics) -> None:
+    driver = XM430Driver(XM430Config(port=bus.port, watchdog=5))  # 100 ms
+    driver.configure()
+    driver.activate()
+    try:
+        driver.write((0.2, 0.2))
+        _flush(driver)
+        assert np.all(bus.torques(np.zeros(2), 0.001) > 0.1)
+        time.sleep(0.3)
+        assert bus.servo(1).get("bus_watchdog") == 0xFF
+        np.testing.assert_allclose(bus.torques(np.zeros(2), 0.001), 0.0)
+        with pytest.raises(WatchdogExpired, match=r"servos \[1, 2\] .*100 ms"):
+            driver.read()  # the expiry is seen in the cycle's own read
+        assert driver.state is State.ERROR and driver.watchdog_expiries == 1
+        driver.rearm()
+        assert bus.servo(1).get("bus_watchdog") == 5
+        driver.write((0.2, 0.2))
+        _flush(driver)
+        assert np.all(bus.torques(np.zeros(2), 0.001) > 0.1)
+    finally:
+        driver.close()
 
 
 def test_close_turns_torque_off_even_after_an_error(bus, driver) -> None:

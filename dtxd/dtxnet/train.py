@@ -60,19 +60,19 @@ class Losses:
     L_i: float = 0.0
 
 
-def _losses(pred: Prediction, b: dict[str, torch.Tensor], cfg: TrainConfig) -> tuple[torch.Tensor, Losses]:
+def compute_losses(pred: Prediction, b: dict[str, torch.Tensor], cfg: TrainConfig) -> tuple[torch.Tensor, Losses]:
     L_o = task_loss(pred.o, b["target_o"], cfg.alpha)
     L = cfg.w_o * L_o
-    parts = Losses(L_o=float(L_o))
+    parts = Losses(L_o=L_o.item())
     if pred.joints is not None:
         L_j = nn.functional.mse_loss(pred.joints, b["target_joints"])
         L = L + cfg.w_j * L_j
-        parts.L_j = float(L_j)
+        parts.L_j = L_j.item()
     if pred.image is not None:
         L_i = nn.functional.mse_loss(pred.image, b["target_mask"])
         L = L + cfg.w_i * L_i
-        parts.L_i = float(L_i)
-    parts.L = float(L)
+        parts.L_i = L_i.item()
+    parts.L = L.item()
     return L, parts
 
 
@@ -108,7 +108,7 @@ def evaluate(model: DTXNet, windows: Windows, starts: np.ndarray, cfg: TrainConf
         for i in range(0, len(starts), 256):
             chunk = starts[i : i + 256]
             b = windows.batch(chunk)
-            _, parts = _losses(model(b["joints"], b["image"], b["u"]), b, cfg)
+            _, parts = compute_losses(model(b["joints"], b["image"], b["u"]), b, cfg)
             for k in ("L", "L_o", "L_j", "L_i"):
                 setattr(total, k, getattr(total, k) + getattr(parts, k) * len(chunk))
             n += len(chunk)
@@ -140,7 +140,7 @@ def train(
             if len(chunk) < 2:  # BatchNorm needs two samples
                 continue
             b = windows.batch(chunk)
-            loss, parts = _losses(model(b["joints"], b["image"], b["u"]), b, cfg)
+            loss, parts = compute_losses(model(b["joints"], b["image"], b["u"]), b, cfg)
             opt.zero_grad()
             loss.backward()
             opt.step()

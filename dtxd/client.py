@@ -1,0 +1,90 @@
+"""The command-line Zenoh clients: target, pattern, estop, status and watch.
+
+Each opens a Zenoh session in client mode to the daemon's endpoint (tcp/127.0.0.1:7447 by
+default), so nothing is needed but a running dtxd. Commands use `get`, so the daemon's reply
+(ok, or the error that names the problem) is printed and sets the exit code.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import zenoh
+
+from dtxd.bridge import ZenohConfig, dumps, session_config
+
+TIMEOUT = 3.0  # s to wait for the daemon's reply
+
+
+class ClientError(RuntimeError):
+    """The daemon could not be reached or refused the command."""
+
+
+def _open(cfg: ZenohConfig) -> zenoh.Session:
+    try:
+        return zenoh.open(session_config(cfg, client=True))
+    except zenoh.ZError as exc:
+        where = ", ".join(cfg.connect or cfg.listen)
+        raise ClientError(f"cannot reach a dtxd daemon at {where}: {exc}") from None
+
+
+def find_robot(session: zenoh.Session, robot: str | None) -> str:
+    """The robot to talk to: the one given, or the only daemon alive."""
+    if robot:
+        return robot
+    alive = sorted(
+        {str(r.ok.key_expr).split("/")[1] for r in session.liveliness().get("dtxd/*/alive", timeout=TIMEOUT) if r.ok}
+    )
+    if len(alive) != 1:
+        raise ClientError(f"{'no daemon' if not alive else 'several daemons: ' + ', '.join(alive)} alive; give --robot")
+    return alive[0]
+
+
+def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> dict:
+    """`get` on dtxd/<robot>/<key> with the document as payload; the daemon's reply."""
+    with _open(cfg) as s:
+        robot = find_robot(s, robot)
+        payload = dumps(doc) if doc is not None else None
+        for reply in s.get(f"dtxd/{robot}/{key}", payload=payload, timeout=TIMEOUT):
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            raise ClientError(json.loads(reply.err.payload.to_bytes()).get("error", "refused"))
+    raise ClientError(f"no reply from dtxd/{robot}/{key} within {TIMEOUT} s")
+
+
+def watch(cfg: ZenohConfig, robot: str | None, out=sys.stdout, seconds: float | None = None) -> None:
+    """A live view: one line per control tick, and every hit and error as it comes."""
+    with _open(cfg) as s:
+        robot = find_robot(s, robot)
+        sub = s.declare_subscriber(f"dtxd/{robot}/**", zenoh.handlers.RingChannel(256))
+        end = time.monotonic() + seconds if seconds else None
+        print(f"watching dtxd/{robot} (Ctrl-C to stop)", file=out)
+        while end is None or time.monotonic() < end:
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.01)
+                continue
+            print(
+                _line(str(sample.key_expr).removeprefix(f"dtxd/{robot}/"), json.loads(sample.payload.to_bytes())),
+                file=out,
+                flush=True,
+            )
+
+
+def _line(key: str, doc: dict) -> str:
+    if key == "control":
+        target = max(doc["target"]) if doc["target"] else 0.0
+        predicted = max(doc["predicted"]) if doc.get("predicted") else float("nan")
+        cmd = ", ".join(f"{u:+.2f}" for u in doc["command"])
+        return (
+            f"tick {doc['tick']:6d} {doc['mode']:5s} target(max) {target:4.2f} predicted(max) {predicted:5.2f}"
+            f" measured {doc['measured']:5.2f}  u [{cmd}] N m  compute {doc['compute_ms']:5.1f} ms"
+            f"  slack {doc['slack_ms']:6.1f} ms  overruns {doc['overruns']}"
+        )
+    if key == "event/hit":
+        return f"HIT volume {doc['volume']:.2f}"
+    if key == "error":
+        return f"ERROR {doc.get('key', doc.get('source', ''))}: {doc.get('error')}"
+    return ""

@@ -1,0 +1,184 @@
+"""dtxd's configuration: one TOML file, one section per component, every key checked.
+
+Each section maps onto the config dataclass that sits beside its component (`[xm430]` ->
+`drivers.xm430.XM430Config`, `[train]` -> `dtxd.dtxnet.train.TrainConfig`, ...). A key that does
+not exist, a value of the wrong type or out of range stops loading with a ConfigError that
+names the file, the section and the key. `systemd/dtxd.toml` lists every key with its default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomlkit
+
+from drivers.d435 import D435Config
+from drivers.mic import MicConfig
+from drivers.xm430 import XM430Config
+from dtxd.babble import BabbleConfig
+from dtxd.bridge import ZenohConfig
+from dtxd.dtxnet.control import ControlConfig
+from dtxd.dtxnet.train import TrainConfig
+from dtxd.perception.image import ImageConfig
+from dtxd.perception.task import SoundCalibration
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the file, section and key."""
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Who this robot is."""
+
+    id: str = "wadaiko"  # the <robot> in the Zenoh keys dtxd/<robot>/...
+
+
+@dataclass(frozen=True)
+class SoundConfig:
+    """Task state from sound: the band and the calibration made by `dtxd calibrate`."""
+
+    window: int = 3200  # samples of the FFT window that ends at each tick (1/15 s at 48 kHz)
+    v_thre: float | None = None  # band peak that counts as a hit; None: not calibrated yet
+    v_ref: float | None = None  # band peak that reads as o = 1
+
+    def calibration(self) -> SoundCalibration | None:
+        """The calibration, or None before `dtxd calibrate` has run."""
+        if self.v_thre is None or self.v_ref is None:
+            return None
+        return SoundCalibration(self.v_thre, self.v_ref)
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Random-torque data collection (`dtxd collect`)."""
+
+    steps: int = 4500  # 5 min at 15 Hz, the paper's dataset
+    rate: float = 15.0  # Hz, control rate
+    raw_every: int = 75  # keep every k-th raw camera frame (5 s at 15 Hz), for debugging
+    seed: int = 0  # seed of the random walk and of the twin's noise
+    out: str = "data"  # folder for new datasets
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.rate <= 0 or self.raw_every < 1:
+            raise ValueError("steps and raw_every must be >= 1 and rate > 0")
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """What the daemon runs and how it judges its sensors."""
+
+    model: str = "models/dtxnet-3+.pt"  # DTXNET checkpoint
+    pattern: str = "off"  # target generator at start: constant, random or off
+    stale_joints: float = 0.25  # s: older servo data puts the daemon in safe mode
+    stale_frame: float = 0.3  # s: older camera frame, idem
+    stale_audio: float = 0.25  # s: older audio window, idem
+    record: str = ""  # folder to record each run into as a dataset; empty: no recording
+    threads: int = 1  # torch threads of the optimisation (the loop and the drivers need the other core)
+
+    def __post_init__(self) -> None:
+        if min(self.stale_joints, self.stale_frame, self.stale_audio) <= 0 or self.threads < 1:
+            raise ValueError("staleness bounds must be > 0 s and threads >= 1")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    xm430: XM430Config = field(default_factory=XM430Config)
+    d435: D435Config = field(default_factory=D435Config)
+    mic: MicConfig = field(default_factory=MicConfig)
+    image: ImageConfig = field(default_factory=ImageConfig)
+    sound: SoundConfig = field(default_factory=SoundConfig)
+    babble: BabbleConfig = field(default_factory=BabbleConfig)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+
+
+def _allowed(hint: object) -> tuple[type, ...]:
+    """The plain types a field's annotation admits (int, float, str, bool, tuple, None)."""
+    args = typing.get_args(hint)
+    if typing.get_origin(hint) in (types.UnionType, typing.Union):
+        return tuple(t for a in args for t in _allowed(a))
+    if typing.get_origin(hint) is tuple:
+        return (tuple,)
+    return (hint,) if isinstance(hint, type) else ()
+
+
+def _check_value(where: str, hint: object, default: object, value: object) -> object:
+    """The TOML value as the field's type, or a ConfigError naming `where`."""
+    allowed = _allowed(hint)
+    if tuple in allowed:
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list like {list(default)}, got {value!r}")
+        item_hint = (typing.get_args(hint) or (object,))[0]
+        return tuple(_check_value(f"{where}[{i}]", item_hint, None, v) for i, v in enumerate(value))
+    if isinstance(value, bool):
+        ok = bool in allowed or object in allowed
+    elif isinstance(value, int):
+        ok = int in allowed or float in allowed or object in allowed
+        value = float(value) if ok and int not in allowed and float in allowed else value
+    else:
+        ok = isinstance(value, allowed) or object in allowed
+    if not ok:
+        names = " or ".join(t.__name__ for t in allowed if t is not type(None))
+        raise ConfigError(f"{where}: expected {names}, got {value!r}")
+    return value
+
+
+def _section(source: str, name: str, cls: type, table: object) -> object:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: [{name}] must be a table")
+    defaults = cls()
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in table.items():
+        where = f"{source}: {name}.{key}"
+        if key not in known:
+            raise ConfigError(f"{where}: unknown key; [{name}] has {', '.join(sorted(known))}")
+        kwargs[key] = _check_value(where, hints[key], getattr(defaults, key), value)
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"{source}: [{name}]: {exc}") from exc
+
+
+def load(path: Path | None = None) -> Config:
+    """The configuration from a TOML file (defaults for what it leaves out), or the defaults."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"no config file at {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    kwargs = {}
+    for name, table in data.items():
+        if name not in sections:
+            raise ConfigError(f"{path}: unknown section [{name}]; known: {', '.join(sections)}")
+        kwargs[name] = _section(str(path), name, type(getattr(Config(), name)), table)
+    return Config(**kwargs)
+
+
+def store_calibration(path: Path, calibration: SoundCalibration) -> None:
+    """Write v_thre and v_ref into [sound] of the TOML file, keeping its comments."""
+    path = Path(path)
+    doc = tomlkit.parse(path.read_text()) if path.exists() else tomlkit.document()
+    if "sound" not in doc:
+        doc["sound"] = tomlkit.table()
+    doc["sound"]["v_thre"] = float(calibration.v_thre)
+    doc["sound"]["v_ref"] = float(calibration.v_ref)
+    path.write_text(tomlkit.dumps(doc))

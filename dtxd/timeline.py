@@ -1,0 +1,116 @@
+"""The target timeline: the hits asked for, and the paper's target generators.
+
+A target is a hit of volume o_target (the task state, 0..2) at a time on the host monotonic
+clock. The control task asks for the horizon: the target of each of the next T_control ticks,
+0 where no hit is asked. A hit belongs to the tick nearest to its time.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+MAX_VOLUME = 2.0  # the paper's targets are in [0, 2]
+MAX_PENDING = 10_000  # scheduled hits kept at most: a flood of commands cannot exhaust memory
+
+
+@dataclass(frozen=True, order=True)
+class Target:
+    """One hit asked for: when (host monotonic s) and how loud (task state o)."""
+
+    time: float
+    volume: float
+
+
+class Timeline:
+    """Scheduled hits, thread-safe, in time order."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._targets: list[Target] = []
+
+    def add(self, target: Target) -> None:
+        """Schedule a hit; raises ValueError when too many are pending."""
+        with self._lock:
+            if len(self._targets) >= MAX_PENDING:
+                raise ValueError(f"{MAX_PENDING} hits are already scheduled")
+            bisect.insort(self._targets, target)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._targets.clear()
+
+    def pending(self, after: float) -> list[Target]:
+        """Hits at or after `after`."""
+        with self._lock:
+            i = bisect.bisect_left(self._targets, Target(after, -np.inf))
+            return list(self._targets[i:])
+
+    def horizon(self, now: float, period: float, steps: int) -> np.ndarray:
+        """o_target for the ticks now + i * period, i = 1..steps (0 where nothing is asked)."""
+        out = np.zeros(steps)
+        lo, hi = now + 0.5 * period, now + (steps + 0.5) * period
+        with self._lock:
+            i = bisect.bisect_left(self._targets, Target(lo, -np.inf))
+            for t in self._targets[i:]:
+                if t.time >= hi:
+                    break
+                k = round((t.time - now) / period) - 1
+                out[k] = max(out[k], t.volume)
+        return out
+
+    def forget_before(self, t: float) -> None:
+        """Drop hits older than t (they are history)."""
+        with self._lock:
+            i = bisect.bisect_left(self._targets, Target(t, -np.inf))
+            del self._targets[:i]
+
+
+class Pattern:
+    """A built-in target generator, asked once per tick for the tick T_control steps ahead."""
+
+    name = "off"
+
+    def next(self, step: int) -> float:
+        """The target of control step `step` (0: no hit)."""
+        return 0.0
+
+
+class Constant(Pattern):
+    """The paper's Constant Target Generation: o_target = 1 every 2 s."""
+
+    name = "constant"
+
+    def __init__(self, rate: float = 15.0, every: float = 2.0, volume: float = 1.0) -> None:
+        self.every_steps = max(1, round(every * rate))
+        self.volume = volume
+
+    def next(self, step: int) -> float:
+        return self.volume if step % self.every_steps == 0 else 0.0
+
+
+class Random(Pattern):
+    """The paper's Random Target Generation: each step, with 10 % probability, U[0, 2]."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0, probability: float = 0.1, high: float = MAX_VOLUME) -> None:
+        self._rng = np.random.default_rng(seed)
+        self.probability = probability
+        self.high = high
+
+    def next(self, step: int) -> float:
+        hit = self._rng.random() < self.probability
+        volume = self._rng.uniform(0.0, self.high)
+        return float(volume) if hit else 0.0
+
+
+def make_pattern(name: str, rate: float, seed: int = 0) -> Pattern:
+    """The generator called `name`: constant, random or off."""
+    patterns = {"constant": lambda: Constant(rate), "random": lambda: Random(seed), "off": Pattern}
+    if name not in patterns:
+        raise ValueError(f"pattern must be one of {', '.join(patterns)}, got {name!r}")
+    return patterns[name]()

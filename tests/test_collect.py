@@ -1,0 +1,66 @@
+"""`dtxd collect --sim`: babbling through the real drivers and twins, killed with SIGKILL mid-run.
+
+One collection serves the whole session (`killed_run` in conftest.py): it runs as `dtxd
+collect` in a subprocess and is killed with SIGKILL once it has flushed 600 steps; the dataset
+it leaves must open, follow the paper's torque rule step by step, and train (test_dtxnet_train).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dtxd.babble import BabbleConfig
+from dtxd.cli import main
+from dtxd.dataset import open_run, raw_frames
+
+
+def test_a_killed_collection_leaves_a_readable_run(killed_run) -> None:
+    path, flushed = killed_run
+    run = open_run(path)
+    assert flushed <= run.n_steps <= flushed + 2 * 15 + 15  # at most the last second or so is lost
+    assert run.attrs["sim"] is True and run.attrs["versions"]["torch"]
+    assert run.attrs["config"]["babble"]["du_max"] == 0.1
+    frames, index = raw_frames(path)
+    assert len(frames) == len(index) >= run.n_steps // 75 and frames.shape[1:] == (480, 640, 3)
+
+
+def test_steps_are_15_hz_and_the_sensors_are_live(killed_run) -> None:
+    run = open_run(killed_run[0])
+    dt = np.diff(run.arrays["time"])
+    assert np.median(dt) == pytest.approx(1 / 15, abs=0.002)
+    assert (run.arrays["image"].sum(axis=(1, 2)) > 20).mean() > 0.95  # the arm is seen
+    assert np.abs(run.arrays["flow"]).max() > 0.1  # and seen moving
+    assert np.ptp(run.arrays["angle"][:, 0]) > 0.5  # the shoulder swings
+    assert run.arrays["v"].max() > 0.02  # the drum was hit
+
+
+def test_the_recorded_commands_follow_the_papers_random_torque(killed_run) -> None:
+    run = open_run(killed_run[0])
+    cfg = BabbleConfig()
+    u, q = run.arrays["command"], run.arrays["angle"]
+    du = np.diff(u, axis=0)
+    assert np.abs(u).max() <= cfg.u_max + 1e-6
+    assert np.abs(du).max() <= cfg.du_max + 1e-6
+    above = q[1:] > np.array(cfg.theta_max)  # past the soft limit, du is -du_max unless clamped
+    pushed = np.isclose(du, -cfg.du_max, atol=1e-6) | np.isclose(u[1:], cfg.u_min, atol=1e-6)
+    assert above.any() and pushed[above].all()
+    below = q[1:] < np.array(cfg.theta_min)
+    pulled = np.isclose(du, cfg.du_max, atol=1e-6) | np.isclose(u[1:], cfg.u_max, atol=1e-6)
+    assert below.any() and pulled[below].all()
+
+
+def test_measured_torque_follows_the_command(killed_run) -> None:
+    run = open_run(killed_run[0])
+    u, tau = run.arrays["command"][:-1], run.arrays["torque"][1:]  # applied during the next period
+    assert np.corrcoef(u[:, 0], tau[:, 0])[0, 1] > 0.9
+
+
+def test_a_wrong_serial_port_is_named(tmp_path: Path, capsys) -> None:
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text('[xm430]\nport = "/dev/ttyUSB-missing"\n')
+    assert main(["--config", str(cfg), "collect", "--steps", "10", "--out", str(tmp_path / "x.zarr")]) == 2
+    assert "/dev/ttyUSB-missing" in capsys.readouterr().err
+    assert not (tmp_path / "x.zarr").exists()

@@ -1,0 +1,75 @@
+"""The TOML configuration: defaults, overrides, and errors that name the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from dtxd.config import Config, ConfigError, load, store_calibration
+from dtxd.perception.task import SoundCalibration
+
+SHIPPED = Path(__file__).parents[1] / "systemd" / "dtxd.toml"
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "dtxd.toml"
+    path.write_text(text)
+    return path
+
+
+def test_no_file_gives_the_defaults() -> None:
+    assert load(None) == Config()
+
+
+def test_values_override_the_defaults_and_lists_become_tuples(tmp_path: Path) -> None:
+    cfg = load(_write(tmp_path, '[xm430]\nport = "/dev/ttyUSB3"\nids = [7, 8]\n[train]\nepochs = 3\n'))
+    assert cfg.xm430.port == "/dev/ttyUSB3" and cfg.xm430.ids == (7, 8)
+    assert cfg.train.epochs == 3 and cfg.train.w_i == 30.0  # the rest keeps the paper's values
+
+
+@pytest.mark.parametrize(
+    ("text", "named"),
+    [
+        ("[xm430]\nprot = 1\n", "xm430.prot: unknown key"),
+        ('[train]\nepochs = "many"\n', "train.epochs: expected int"),
+        ("[trian]\n", "unknown section [trian]"),
+        ("[xm430]\nwatchdog = 500\n", "[xm430]: watchdog must be 1..127"),
+        ("[control]\nN1 = 1\n", "[control]: bad control config"),
+        ("[babble]\ntheta_min = 3\n", "babble.theta_min: expected a list"),
+        ("x = \n", "not valid TOML"),
+    ],
+)
+def test_bad_values_name_the_file_and_the_key(tmp_path: Path, text: str, named: str) -> None:
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load(path)
+    assert named in str(err.value) and str(path) in str(err.value)
+
+
+def test_a_missing_file_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no config file"):
+        load(tmp_path / "nope.toml")
+
+
+def test_calibration_is_stored_and_comments_survive(tmp_path: Path) -> None:
+    path = _write(tmp_path, '# my robot\n[robot]\nid = "left"\n')
+    assert load(path).sound.calibration() is None
+    store_calibration(path, SoundCalibration(0.004, 0.09))
+    assert "# my robot" in path.read_text()
+    cfg = load(path)
+    assert cfg.sound.calibration() == SoundCalibration(0.004, 0.09) and cfg.robot.id == "left"
+
+
+def test_the_shipped_config_lists_the_defaults() -> None:
+    assert load(SHIPPED) == Config()
+
+
+def test_the_shipped_config_names_every_key() -> None:
+    import dataclasses
+
+    text = SHIPPED.read_text()
+    for section in dataclasses.fields(Config):
+        assert f"[{section.name}]" in text
+        for key in dataclasses.fields(getattr(Config(), section.name)):
+            assert f"\n{key.name} =" in text or f"# {key.name} =" in text, f"{section.name}.{key.name}"

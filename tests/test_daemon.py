@@ -1,0 +1,167 @@
+"""The daemon on the twin, in real time, driven over Zenoh on loopback like a user would."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from dtxd.bridge import ZenohConfig, session_config
+from dtxd.cli import main
+from dtxd.client import ClientError, request
+from dtxd.config import Config, DaemonConfig
+from dtxd.daemon import Daemon
+from dtxd.dataset import open_run
+from dtxd.dtxnet import checkpoint
+from dtxd.dtxnet.data import split_windows
+from dtxd.dtxnet.model import DTXNetConfig
+from dtxd.dtxnet.train import TrainConfig, train
+from dtxd.perception.image import ImageConfig
+from dtxd.perception.task import calibrate
+
+PORT = 17447 + os.getpid() % 1000
+
+
+@pytest.fixture(scope="module")
+def model(killed_run, tmp_path_factory) -> Path:
+    """A 3+ DTXNET trained for a few epochs on the session's twin run."""
+    run = open_run(killed_run[0])
+    cal = calibrate(run.arrays["v"])
+    cfg = TrainConfig(epochs=3)
+    windows = split_windows([run], cfg.T_train, cal, cfg.train_fraction)
+    path = tmp_path_factory.mktemp("model") / "dtxnet-3+.pt"
+    checkpoint.save(
+        path, train(DTXNetConfig(type="3+"), windows, cfg), cfg, windows.normalisation, cal, ImageConfig(), []
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def zcfg() -> ZenohConfig:
+    return ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT}",))
+
+
+@pytest.fixture(scope="module")
+def daemon(model, zcfg):
+    """`dtxd run --sim` in a thread of this process, until the module's tests are done."""
+    cfg = dataclasses.replace(Config(), daemon=DaemonConfig(model=str(model)), zenoh=zcfg)
+    d = Daemon(cfg, sim=True, seed=1)
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            loop.run_until_complete(d.run(stop))
+        except BaseException as exc:
+            errors.append(exc)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while d.mode != "run" and time.monotonic() < deadline and not errors:
+        time.sleep(0.1)
+    assert d.mode == "run", f"daemon did not start: {errors}"
+    yield d
+    loop.call_soon_threadsafe(stop.set)
+    thread.join(timeout=15)
+    assert not thread.is_alive() and not errors
+    assert d.devices.bus.state.value == "finalized"  # closed: torque off on the way out
+
+
+def _collect(zcfg: ZenohConfig, key: str, seconds: float) -> list[dict]:
+    got: list[dict] = []
+    with zenoh.open(session_config(zcfg, client=True)) as s:
+        sub = s.declare_subscriber(key, lambda smp: got.append(json.loads(smp.payload.to_bytes())))
+        time.sleep(seconds)
+        sub.undeclare()
+    return got
+
+
+def test_status_names_the_robot_the_model_and_the_mode(daemon, zcfg) -> None:
+    st = request(zcfg, None, "status", None)  # the only daemon alive is found by liveliness
+    assert st["ok"] and st["robot"] == "sim" and st["mode"] == "run"
+    assert st["model"]["type"] == "3+" and len(st["model"]["sha256"]) == 64
+    assert st["drivers"]["bus"]["state"] == "active"
+
+
+def test_control_telemetry_arrives_at_15_hz_with_every_field(daemon, zcfg) -> None:
+    msgs = _collect(zcfg, "dtxd/sim/control", 2.0)
+    assert 24 <= len(msgs) <= 34
+    m = msgs[-1]
+    assert m["v"] == 1 and len(m["target"]) == 8 and len(m["predicted"]) == 8 and len(m["command"]) == 2
+    assert all(abs(u) <= 0.3 for u in m["command"]) and m["compute_ms"] > 0
+    ticks = [x["tick"] for x in msgs]
+    assert ticks == sorted(ticks)
+
+
+def test_a_target_is_scheduled_and_enters_the_horizon(daemon, zcfg) -> None:
+    reply = request(zcfg, "sim", "cmd/target", {"volume": 1.5, "in": 0.4})
+    assert reply["ok"] and reply["scheduled"] == 1
+    msgs = _collect(zcfg, "dtxd/sim/control", 0.5)
+    assert any(1.5 in m["target"] for m in msgs)
+
+
+def test_bad_commands_are_refused_by_get_and_published_for_put(daemon, zcfg) -> None:
+    with pytest.raises(ClientError, match="'volume' must be in"):
+        request(zcfg, "sim", "cmd/target", {"volume": 7, "in": 1})
+    before = daemon.bridge.rejected
+    errors: list[dict] = []
+    with zenoh.open(session_config(zcfg, client=True)) as s:
+        sub = s.declare_subscriber("dtxd/sim/error", lambda smp: errors.append(json.loads(smp.payload.to_bytes())))
+        s.put("dtxd/sim/cmd/target", b"{not json")
+        s.put("dtxd/sim/cmd/estop", b'{"v": 1, "estop": "maybe"}')
+        time.sleep(0.5)
+        sub.undeclare()
+    assert daemon.bridge.rejected == before + 2 and daemon.mode == "run"
+    assert [e["key"] for e in errors] == ["dtxd/sim/cmd/target", "dtxd/sim/cmd/estop"]
+    assert "not JSON" in errors[0]["error"]
+
+
+def test_estop_holds_zero_torque_until_cleared(daemon, zcfg) -> None:
+    assert request(zcfg, "sim", "cmd/estop", {"estop": True})["estop"] is True
+    time.sleep(0.4)
+    assert daemon.mode == "estop"
+    msgs = _collect(zcfg, "dtxd/sim/control", 0.5)
+    assert msgs and all(m["command"] == [0.0, 0.0] for m in msgs)
+    request(zcfg, "sim", "cmd/estop", {"estop": False})
+    time.sleep(0.4)
+    assert daemon.mode == "run"
+
+
+def test_a_stale_camera_puts_the_daemon_in_safe_mode_and_it_recovers(daemon) -> None:
+    daemon.devices.camera.deactivate()
+    time.sleep(0.8)
+    assert daemon.mode == "safe" and "camera" in daemon.reason
+    assert np.allclose(daemon.last["command"], 0.0)
+    daemon.devices.camera.activate()
+    time.sleep(0.8)
+    assert daemon.mode == "run"
+
+
+def test_the_cli_clients_talk_to_the_daemon(daemon, zcfg, tmp_path: Path, capsys) -> None:
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n')
+    assert main(["--config", str(cfg), "pattern", "constant"]) == 0
+    assert '"pattern": "constant"' in capsys.readouterr().out
+    assert main(["--config", str(cfg), "target", "--volume", "1", "--in", "1"]) == 0
+    assert main(["--config", str(cfg), "target", "--volume", "5", "--in", "1"]) == 2
+    assert "'volume' must be in" in capsys.readouterr().err
+    assert main(["--config", str(cfg), "watch", "--seconds", "1"]) == 0
+    assert "tick" in capsys.readouterr().out
+    assert main(["--config", str(cfg), "pattern", "off"]) == 0
+
+
+def test_a_client_without_a_daemon_says_so(tmp_path: Path, capsys) -> None:
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:9"]\n')
+    assert main(["--config", str(cfg), "status"]) == 2
+    assert "cannot reach a dtxd daemon" in capsys.readouterr().err
