@@ -135,9 +135,7 @@ class Driver(ABC):
     def _transition(self, allowed: set[State], hook: Callable[[], None], target: State) -> None:
         if self._state not in allowed:
             names = " or ".join(sorted(s.value for s in allowed))
-            raise LifecycleError(
-                f"{self.name}: cannot go to {target.value} from {self._state.value}, needs {names}"
-            )
+            raise LifecycleError(f"{self.name}: cannot go to {target.value} from {self._state.value}, needs {names}")
         try:
             hook()
         except Exception as exc:

@@ -201,8 +201,7 @@ class D435Driver(Driver):
         if want is None:
             if len(devices) > 1:
                 raise DriverError(
-                    f"{len(devices)} RealSense cameras found ({', '.join(serials)}); "
-                    "set D435Config.serial to pick one"
+                    f"{len(devices)} RealSense cameras found ({', '.join(serials)}); set D435Config.serial to pick one"
                 )
             return devices[0]
         for device, serial in zip(devices, serials, strict=True):
@@ -237,9 +236,7 @@ class D435Driver(Driver):
                 return v
             offers.append(_describe(p))
         want = f"{cfg.width}x{cfg.height} rgb8 @ {cfg.fps} fps"
-        raise DriverError(
-            f"{label}: the colour sensor offers no {want}; it offers: {', '.join(sorted(set(offers)))}"
-        )
+        raise DriverError(f"{label}: the colour sensor offers no {want}; it offers: {', '.join(sorted(set(offers)))}")
 
     @staticmethod
     def _hold_frame_rate(sensor: rs.sensor, label: str) -> None:
@@ -265,9 +262,7 @@ class D435Driver(Driver):
             return
         cfg = self.config
         if image.shape != (cfg.height, cfg.width, 3):
-            self.fail(
-                f"D435 {self._serial}: frame of shape {image.shape}, expected {cfg.height}x{cfg.width}x3"
-            )
+            self.fail(f"D435 {self._serial}: frame of shape {image.shape}, expected {cfg.height}x{cfg.width}x3")
             return
         image.flags.writeable = False
         value = ColorFrame(image, number, domain)

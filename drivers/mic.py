@@ -25,8 +25,10 @@ Losses are counted and logged, never silent:
 A source that delivers samples faster than real time (the twin's FIFO after the twin closed)
 puts the driver in ERROR and stops the stream.
 
-PortAudio lists the devices once, when sounddevice is imported: a microphone plugged in later is
-not found until PortAudio is re-initialised (see sim/mic_twin.py).
+sounddevice is imported at configure, not with this module: its import initialises PortAudio,
+which probes every ALSA device, and MicConfig and AudioWindow are needed without that.
+PortAudio lists the devices once, then: a microphone plugged in later is not found until
+PortAudio is re-initialised (see sim/mic_twin.py).
 """
 
 from __future__ import annotations
@@ -37,12 +39,14 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import sounddevice as sd
 
 from drivers.base import DeviceNotFound, Driver, DriverError, State
+
+if TYPE_CHECKING:
+    import sounddevice as sd
 
 log = logging.getLogger(__name__)
 
@@ -215,6 +219,8 @@ class MicDriver(Driver):
     # -- lifecycle hooks -------------------------------------------------------------------
     def _on_configure(self) -> None:
         """Find the input device and open (not start) its stream."""
+        import sounddevice as sd
+
         c = self.config
         index, info = self._find_input(c.device)
         label = self._label(c.device, info["name"])
@@ -246,6 +252,8 @@ class MicDriver(Driver):
 
     def _on_activate(self) -> None:
         """Start the stream; its first block starts a new host-time segment."""
+        import sounddevice as sd
+
         assert self._stream is not None
         with self._ring_lock:
             self._clock.resync()
@@ -256,6 +264,8 @@ class MicDriver(Driver):
 
     def _on_deactivate(self) -> None:
         """Stop the stream; the device stays open."""
+        import sounddevice as sd
+
         if self._stream is None:
             return
         self._stopping = True
@@ -269,6 +279,8 @@ class MicDriver(Driver):
 
     def _on_close(self) -> None:
         """Close the stream, if any."""
+        import sounddevice as sd
+
         stream, self._stream = self._stream, None
         if stream is not None:
             self._stopping = True
@@ -357,6 +369,8 @@ class MicDriver(Driver):
                 f"its source has no clock (on the twin: closed too early, or PortAudio reads more "
                 f"than its chunk: block_size must divide it, latency 'low')"
             )
+            import sounddevice as sd
+
             raise sd.CallbackAbort
         adc = time_info.inputBufferAdcTime
         device_time = adc if adc > 0 else first / self.sample_rate
@@ -394,6 +408,8 @@ class MicDriver(Driver):
 
     def _find_input(self, device: str | int | None) -> tuple[int, dict]:
         """Resolve `device` to a PortAudio input device, or raise DeviceNotFound listing the inputs."""
+        import sounddevice as sd
+
         devices = list(sd.query_devices())
         inputs = [d for d in devices if d["max_input_channels"] > 0]
         listing = ", ".join(f"{d['index']}: {d['name']!r}" for d in inputs) or "none"

@@ -54,8 +54,9 @@ def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> 
     raise ClientError(f"no reply from dtxd/{robot}/{key} within {TIMEOUT} s")
 
 
-def watch(cfg: ZenohConfig, robot: str | None, out=sys.stdout, seconds: float | None = None) -> None:
+def watch(cfg: ZenohConfig, robot: str | None, out=None, seconds: float | None = None) -> None:
     """A live view: one line per control tick, and every hit and error as it comes."""
+    out = out or sys.stdout
     with _open(cfg) as s:
         robot = find_robot(s, robot)
         sub = s.declare_subscriber(f"dtxd/{robot}/**", zenoh.handlers.RingChannel(256))

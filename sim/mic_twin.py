@@ -27,8 +27,8 @@ The ALSA configuration is a file in a temporary directory, added to the process'
 
 Facts this rests on (alsa-lib 1.2.8, PortAudio 19.6, sounddevice 0.5, checked with strace):
 
-- The file plugin reads `infile` only in read/write access, not through mmap. It offers no
-  mmap then, so PortAudio falls back to `snd_pcm_readi`, one host buffer per call.
+- The file plugin reads `infile` only on the read/write path, not through mmap. On this
+  device PortAudio uses that path: `snd_pcm_readi`, one host buffer per `read()` of the FIFO.
 - Opening the PCM opens the FIFO for reading, which blocks until a writer has it open. The
   twin therefore holds it open read-write from start to close, so PortAudio can enumerate and
   open the device at any time.
@@ -46,7 +46,8 @@ Facts this rests on (alsa-lib 1.2.8, PortAudio 19.6, sounddevice 0.5, checked wi
 - PortAudio lists devices once, in `Pa_Initialize`. `start()` re-initialises it (sounddevice's
   `_terminate()` / `_initialize()`, the re-scan its maintainer recommends) when the twin's
   device is not listed yet. That closes every open PortAudio stream: start the twin before
-  opening streams. ALSA itself re-reads `ALSA_CONFIG_PATH` on every open.
+  opening streams. alsa-lib itself reloads its configuration at the next open whenever
+  `ALSA_CONFIG_PATH` or one of its files changed, so no variable has to be set in advance.
 
 Nobody reading is like an ADC whose buffer overruns: at most `max_backlog` of audio waits in
 the FIFO, and the oldest chunks are drained and counted in `dropped`.

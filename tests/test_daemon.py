@@ -122,8 +122,9 @@ def test_bad_commands_are_refused_by_get_and_published_for_put(daemon, zcfg) -> 
         time.sleep(0.5)
         sub.undeclare()
     assert daemon.bridge.rejected == before + 2 and daemon.mode == "run"
-    assert [e["key"] for e in errors] == ["dtxd/sim/cmd/target", "dtxd/sim/cmd/estop"]
-    assert "not JSON" in errors[0]["error"]
+    by_key = {e["key"]: e["error"] for e in errors}  # two keys: no order between them
+    assert set(by_key) == {"dtxd/sim/cmd/target", "dtxd/sim/cmd/estop"}
+    assert "not JSON" in by_key["dtxd/sim/cmd/target"]
 
 
 def test_estop_holds_zero_torque_until_cleared(daemon, zcfg) -> None:

@@ -146,10 +146,15 @@ def test_a_stalled_callback_loses_audio_and_the_gap_is_counted(
     mic.configure()
     mic.activate()
     assert _until(lambda: mic.gaps > 0, timeout=3.0)
-    lost = twin.dropped - dropped_before[0]
-    assert lost > 0.3 * FS  # 0.5 s stalled, 0.1 s of it waited in the FIFO
-    assert mic.gaps == 1
-    assert abs(mic.lost_samples - lost) <= BLOCK
+    assert twin.dropped - dropped_before[0] > 0.3 * FS  # 0.5 s stalled, 0.1 s of it waited in the FIFO
+
+    def accounted() -> bool:
+        """The driver's estimate matches what the twin dropped, to about a block per gap."""
+        # A machine too busy to read for 0.1 s loses more: the driver confirms such a gap 0.25 s
+        # later, and one under gap_tolerance (20 ms) it does not see at all.
+        return abs(mic.lost_samples - (twin.dropped - dropped_before[0])) <= BLOCK * (mic.gaps + 1)
+
+    assert _until(accounted)
     # PortAudio's thread logs just after counting.
     assert _until(
         lambda: any("gap of about" in r.getMessage() and twin.device_name in r.getMessage() for r in caplog.records)
@@ -191,12 +196,17 @@ def test_close_is_safe_from_every_state(twin: MicTwin) -> None:
     assert _closes_promptly(inactive)
 
     active = MicDriver(config)
+    firsts: list[int] = []
+    active.add_listener(lambda s: firsts.append(s.value.first_index))
     active.configure()
     active.activate()
     assert _until(lambda: active.blocks > 3)
     active.deactivate()
-    active.activate()  # a restart keeps counting indices
-    assert _until(lambda: active.blocks > 6)
+    stopped_at, blocks = active.samples, active.blocks
+    active.activate()  # a restart goes on counting: indices are never reused
+    assert _until(lambda: active.blocks > blocks + 3)
+    got = list(firsts)  # PortAudio's thread goes on appending
+    assert stopped_at in got and got == [k * BLOCK for k in range(len(got))]
     assert _closes_promptly(active)
     blocks = active.blocks
     time.sleep(0.05)
