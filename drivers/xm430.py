@@ -191,6 +191,7 @@ class XM430Driver(Driver):
                 self._write(dxl_id, ADDR_GOAL_CURRENT, 2, 0)
         if failures:
             raise CommError("; ".join(failures))
+        log.info("%s: torque off on servos %s", self.name, list(self.config.ids))
 
     def _on_close(self) -> None:
         if self._bus is None:

@@ -213,9 +213,7 @@ def _train(args: argparse.Namespace) -> int:
     bad = [t for t in types if t not in TYPES_ALL]
     if bad:
         raise ValueError(f"--type must be one of {', '.join(TYPES_ALL)} or all, got {args.type}")
-    if args.device != "cpu":
-        raise ValueError(f"--device {args.device}: training runs on the CPU in this version")
-    train_cfg = cfg.train
+    train_cfg = dataclasses.replace(cfg.train, device=args.device)
     for key in ("epochs", "seed"):
         if getattr(args, key) is not None:
             train_cfg = dataclasses.replace(train_cfg, **{key: getattr(args, key)})

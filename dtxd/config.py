@@ -74,7 +74,7 @@ class DaemonConfig:
     """What the daemon runs and how it judges its sensors."""
 
     model: str = "models/dtxnet-3+.pt"  # DTXNET checkpoint
-    pattern: str = "off"  # target generator at start: constant, random or off
+    pattern: str = "auto"  # target generator at start: constant, random, off; auto: constant with --sim, else off
     stale_joints: float = 0.25  # s: older servo data puts the daemon in safe mode
     stale_frame: float = 0.3  # s: older camera frame, idem
     stale_audio: float = 0.25  # s: older audio window, idem
@@ -84,6 +84,8 @@ class DaemonConfig:
     def __post_init__(self) -> None:
         if min(self.stale_joints, self.stale_frame, self.stale_audio) <= 0 or self.threads < 1:
             raise ValueError("staleness bounds must be > 0 s and threads >= 1")
+        if self.pattern not in ("auto", "constant", "random", "off"):
+            raise ValueError(f"pattern must be auto, constant, random or off, got {self.pattern!r}")
 
 
 @dataclass(frozen=True)

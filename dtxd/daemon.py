@@ -31,6 +31,7 @@ from dtxd.commands import parse_estop, parse_pattern, parse_target
 from dtxd.dataset import DatasetWriter, Step
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
 from dtxd.dtxnet.control import DTXNetController
+from dtxd.notify import sd_notify
 from dtxd.perception.image import ImagePipeline
 from dtxd.perception.sound import band_peak
 from dtxd.safety import Safety, SafetyConfig
@@ -71,7 +72,8 @@ class Daemon:
             )
         )
         self.timeline = Timeline()
-        self.pattern: Pattern = make_pattern(cfg.daemon.pattern, cfg.collect.rate, seed)
+        start = cfg.daemon.pattern if cfg.daemon.pattern != "auto" else ("constant" if sim else "off")
+        self.pattern: Pattern = make_pattern(start, cfg.collect.rate, seed)
         self.counters = {"ticks": 0, "overruns": 0, "hits": 0, "safe_ticks": 0, "watchdog_expiries": 0, "restarts": 0}
         self.started = time.monotonic()
         self.bridge: Bridge | None = None
@@ -133,7 +135,9 @@ class Daemon:
                 self.devices = dev
                 self.bridge.open()
                 await asyncio.get_running_loop().run_in_executor(None, wait_for_sensors, dev, self.cfg.sound.window)
+                self._warm_up()
                 self._set_mode("run")
+                sd_notify(f"READY=1\nSTATUS=controlling {self.robot} with DTXNET {self.checkpoint.type}")
                 tasks = [asyncio.create_task(self._control(dev), name="control")]
                 tasks += [
                     asyncio.create_task(self._supervise(d), name=f"supervise {d.name}") for d in (dev.camera, dev.mic)
@@ -147,9 +151,18 @@ class Daemon:
                         raise t.exception()
                 await asyncio.gather(*tasks, return_exceptions=True)
         finally:
+            sd_notify("STOPPING=1")
             self._set_mode("stopped")
             self.bridge.close()
             self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def _warm_up(self) -> None:
+        """One optimisation on dummy inputs, so the first real tick does not pay for allocation."""
+        m = self.checkpoint.model.config
+        self.controller.step(
+            np.zeros(m.joint_dim), np.zeros((3, 64, 64), np.float32), np.zeros(self.cfg.control.T_control)
+        )
+        self.controller.reset()
 
     def _set_mode(self, mode: str, reason: str = "") -> None:
         if (mode, reason) != (self.mode, self.reason):
@@ -198,6 +211,7 @@ class Daemon:
             while True:
                 await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
                 t = time.monotonic()
+                sd_notify("WATCHDOG=1")  # a hung loop stops these and systemd restarts the daemon
                 try:
                     reading = await dev.bus.aread()
                     joints_time = time.monotonic()

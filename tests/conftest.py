@@ -12,6 +12,13 @@ from pathlib import Path
 import pytest
 import zarr
 
+from dtxd.dataset import open_run
+from dtxd.dtxnet import checkpoint
+from dtxd.dtxnet.data import split_windows
+from dtxd.dtxnet.model import DTXNetConfig
+from dtxd.dtxnet.train import TrainConfig, train
+from dtxd.perception.image import ImageConfig
+from dtxd.perception.task import calibrate
 from sim.world import World
 
 
@@ -22,7 +29,7 @@ def world():
     w.close()
 
 
-KILL_AT = 600  # steps: 40 s of babbling at 15 Hz
+KILL_AT = 900  # steps: 60 s of babbling at 15 Hz
 
 
 @pytest.fixture(scope="session")
@@ -49,3 +56,17 @@ def killed_run(tmp_path_factory) -> tuple[Path, int]:
         proc.wait(timeout=10)
     assert flushed >= KILL_AT, f"collection stopped early (rc {proc.returncode}): {log.read_text()[-2000:]}"
     return path, flushed
+
+
+@pytest.fixture(scope="session")
+def small_model(killed_run, tmp_path_factory) -> Path:
+    """A 3+ DTXNET trained for a few epochs on the session's twin run."""
+    run = open_run(killed_run[0])
+    cal = calibrate(run.arrays["v"])
+    cfg = TrainConfig(epochs=3, train_fraction=0.6)
+    windows = split_windows([run], cfg.T_train, cal, cfg.train_fraction)
+    path = tmp_path_factory.mktemp("model") / "dtxnet-3+.pt"
+    checkpoint.save(
+        path, train(DTXNetConfig(type="3+"), windows, cfg), cfg, windows.normalisation, cal, ImageConfig(), []
+    )
+    return path

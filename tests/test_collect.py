@@ -1,7 +1,7 @@
 """`dtxd collect --sim`: babbling through the real drivers and twins, killed with SIGKILL mid-run.
 
 One collection serves the whole session (`killed_run` in conftest.py): it runs as `dtxd
-collect` in a subprocess and is killed with SIGKILL once it has flushed 600 steps; the dataset
+collect` in a subprocess and is killed with SIGKILL once it has flushed 900 steps; the dataset
 it leaves must open, follow the paper's torque rule step by step, and train (test_dtxnet_train).
 """
 

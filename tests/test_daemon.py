@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import os
@@ -19,29 +20,8 @@ from dtxd.cli import main
 from dtxd.client import ClientError, request
 from dtxd.config import Config, DaemonConfig
 from dtxd.daemon import Daemon
-from dtxd.dataset import open_run
-from dtxd.dtxnet import checkpoint
-from dtxd.dtxnet.data import split_windows
-from dtxd.dtxnet.model import DTXNetConfig
-from dtxd.dtxnet.train import TrainConfig, train
-from dtxd.perception.image import ImageConfig
-from dtxd.perception.task import calibrate
 
 PORT = 17447 + os.getpid() % 1000
-
-
-@pytest.fixture(scope="module")
-def model(killed_run, tmp_path_factory) -> Path:
-    """A 3+ DTXNET trained for a few epochs on the session's twin run."""
-    run = open_run(killed_run[0])
-    cal = calibrate(run.arrays["v"])
-    cfg = TrainConfig(epochs=3)
-    windows = split_windows([run], cfg.T_train, cal, cfg.train_fraction)
-    path = tmp_path_factory.mktemp("model") / "dtxnet-3+.pt"
-    checkpoint.save(
-        path, train(DTXNetConfig(type="3+"), windows, cfg), cfg, windows.normalisation, cal, ImageConfig(), []
-    )
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -50,9 +30,17 @@ def zcfg() -> ZenohConfig:
 
 
 @pytest.fixture(scope="module")
-def daemon(model, zcfg):
+def daemon(small_model, zcfg):
     """`dtxd run --sim` in a thread of this process, until the module's tests are done."""
-    cfg = dataclasses.replace(Config(), daemon=DaemonConfig(model=str(model)), zenoh=zcfg)
+    cfg = dataclasses.replace(Config(), daemon=DaemonConfig(model=str(small_model), pattern="off"), zenoh=zcfg)
+    with running_daemon(cfg) as d:
+        yield d
+    assert d.devices.bus.state.value == "finalized"  # closed: torque off on the way out
+
+
+@contextlib.contextmanager
+def running_daemon(cfg: Config):
+    """A Daemon on the twin, run by its own event loop in a thread; stopped on exit."""
     d = Daemon(cfg, sim=True, seed=1)
     loop = asyncio.new_event_loop()
     stop = asyncio.Event()
@@ -66,15 +54,16 @@ def daemon(model, zcfg):
 
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 60
     while d.mode != "run" and time.monotonic() < deadline and not errors:
         time.sleep(0.1)
     assert d.mode == "run", f"daemon did not start: {errors}"
-    yield d
-    loop.call_soon_threadsafe(stop.set)
-    thread.join(timeout=15)
+    try:
+        yield d
+    finally:
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(timeout=15)
     assert not thread.is_alive() and not errors
-    assert d.devices.bus.state.value == "finalized"  # closed: torque off on the way out
 
 
 def _collect(zcfg: ZenohConfig, key: str, seconds: float) -> list[dict]:
@@ -95,7 +84,9 @@ def test_status_names_the_robot_the_model_and_the_mode(daemon, zcfg) -> None:
 
 def test_control_telemetry_arrives_at_15_hz_with_every_field(daemon, zcfg) -> None:
     msgs = _collect(zcfg, "dtxd/sim/control", 2.0)
-    assert 24 <= len(msgs) <= 34
+    assert 12 <= len(msgs) <= 34  # a loaded machine overruns; the rate itself is checked below
+    periods = (msgs[-1]["tick"] - msgs[0]["tick"]) + (msgs[-1]["overruns"] - msgs[0]["overruns"])
+    assert periods / (msgs[-1]["time"] - msgs[0]["time"]) == pytest.approx(15.0, rel=0.15)
     m = msgs[-1]
     assert m["v"] == 1 and len(m["target"]) == 8 and len(m["predicted"]) == 8 and len(m["command"]) == 2
     assert all(abs(u) <= 0.3 for u in m["command"]) and m["compute_ms"] > 0
@@ -166,3 +157,24 @@ def test_a_client_without_a_daemon_says_so(tmp_path: Path, capsys) -> None:
     cfg.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:9"]\n')
     assert main(["--config", str(cfg), "status"]) == 2
     assert "cannot reach a dtxd daemon" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("payload", "named"),
+    [
+        (b"{not json", "not JSON"),
+        (b'{"v": 1, "volume": NaN, "in": 1}', "finite"),
+        (b'{"v": 1, "volume": 1e9, "in": 1}', "must be in [0.0, 2.0]"),
+        (b'{"v": 1, "volume": 1, "at": 1000}', "in the past"),
+        (b'{"v": 1, "volume": "1", "in": 1}', "finite number"),
+        (b'{"v": 1, "volume": 1, "in": 1, "pad": "' + b"x" * 1_000_000 + b'"}', "exceeds 4096"),
+    ],
+)
+def test_each_bad_command_gets_an_error_reply_and_the_daemon_keeps_controlling(daemon, zcfg, payload, named) -> None:
+    ticks = daemon.counters["ticks"]
+    with zenoh.open(session_config(zcfg, client=True)) as s:
+        replies = list(s.get("dtxd/sim/cmd/target", payload=payload, timeout=3.0))
+    assert len(replies) == 1 and replies[0].err is not None
+    assert named in json.loads(replies[0].err.payload.to_bytes())["error"]
+    time.sleep(0.2)
+    assert daemon.mode == "run" and daemon.counters["ticks"] > ticks

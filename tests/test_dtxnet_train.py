@@ -21,7 +21,8 @@ from dtxd.dtxnet.train import TrainConfig, evaluate, task_loss, train
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate
 
-CFG = TrainConfig(epochs=12, batch_size=32, seed=0)
+# 60 % trains: the validation part (24 s of babbling) then holds several hits.
+CFG = TrainConfig(epochs=12, batch_size=32, seed=0, train_fraction=0.6)
 
 
 @pytest.fixture(scope="module")

@@ -49,6 +49,8 @@ class ControlStep:
     o_pred: np.ndarray  # (T,): predicted o(1..T) of u_seq
     loss: float  # L_control of u_seq
     gamma: float  # the step size that won (0: the gradient step did not help)
+    candidates: np.ndarray  # (N1, T, motors): step b's minibatch
+    refined: np.ndarray  # (N2, T, motors): step e's minibatch, one per gamma
 
 
 class DTXNetController:
@@ -109,4 +111,6 @@ class DTXNetController:
             o_pred=r_o[k].numpy().copy(),
             loss=float(r_losses[k]),
             gamma=float(self._gammas[k]),
+            candidates=candidates.detach().numpy().copy(),
+            refined=refined.numpy().copy(),
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,9 +51,17 @@ class Windows:
     horizon: int
     normalisation: Normalisation
 
+    def to(self, device: str) -> Windows:
+        """The same windows with their tensors on `device`."""
+        if device == "cpu":
+            return self
+        moved = {k: getattr(self, k).to(device) for k in ("joints", "image", "mask", "u", "o")}
+        return dataclasses.replace(self, **moved)
+
     def batch(self, starts: np.ndarray) -> dict[str, torch.Tensor]:
         """Inputs at t and targets over t+1..t+T for each start step t."""
         steps = torch.as_tensor(starts)[:, None] + torch.arange(self.horizon + 1)[None, :]  # (B, T+1)
+        steps = steps.to(self.joints.device)
         return {
             "joints": self.joints[steps[:, 0]],
             "image": self.image[steps[:, 0]],

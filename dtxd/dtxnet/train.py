@@ -34,6 +34,7 @@ class TrainConfig:
     lr: float = 1e-3  # Adam's default; the paper names Adam only
     seed: int = 0
     threads: int = 2  # torch CPU threads: this machine's 2 cores
+    device: str = "cpu"  # or "cuda"; deterministic only on the CPU
 
     def __post_init__(self) -> None:
         if self.T_train < 1 or self.epochs < 1 or self.batch_size < 1 or not 0 < self.train_fraction < 1:
@@ -125,7 +126,10 @@ def train(
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
-    model = DTXNet(model_config)
+    if cfg.device != "cpu" and not torch.cuda.is_available():
+        raise ValueError(f"--device {cfg.device}: no CUDA device is available here")
+    windows = windows.to(cfg.device)
+    model = DTXNet(model_config).to(cfg.device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     result = TrainResult(model=model, best_epoch=-1, best_val_L_o=math.inf)
     best_state = None
@@ -159,6 +163,6 @@ def train(
         if progress is not None:
             progress(record, result)
     model.load_state_dict(best_state)
-    model.eval()
+    model.to("cpu").eval()
     result.windows_per_second = seen / busy if busy else 0.0
     return result

@@ -1,0 +1,152 @@
+"""`dtxd --sim` as systemd runs it: a process that notifies READY and WATCHDOG, and stops on SIGTERM."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from dtxd.bridge import ZenohConfig, session_config
+
+PORT = 18447 + os.getpid() % 1000
+
+
+class Notifications:
+    """A listening NOTIFY_SOCKET, drained by a thread as systemd drains it."""
+
+    def __init__(self) -> None:
+        self.path = os.path.join(tempfile.mkdtemp(prefix="dtxd-"), "notify")  # unix paths stay short
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(self.path)
+        self.sock.settimeout(0.2)
+        self.got: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096).decode()
+            except TimeoutError:
+                continue
+            self.got += [(time.monotonic(), m) for m in data.split("\n") if m]
+
+    def wait_for(self, message: str, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if any(m == message for _, m in self.got):
+                return True
+            time.sleep(0.1)
+        return False
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+
+
+def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_model: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n')
+    notes = Notifications()
+    log = tmp_path / "daemon.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dtxd.cli", "--config", str(cfg), "--sim"],
+            env={**os.environ, "NOTIFY_SOCKET": notes.path},
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+    try:
+        assert notes.wait_for("READY=1", 90), log.read_text()[-3000:]
+        ready_at = next(t for t, m in notes.got if m == "READY=1")
+        time.sleep(1.0)
+        pings = [t for t, m in notes.got if m == "WATCHDOG=1" and ready_at < t < ready_at + 1.0]
+        assert len(pings) >= 10  # every tick at 15 Hz
+        control: list[dict] = []
+        zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT}",))
+        with zenoh.open(session_config(zcfg, client=True)) as s:
+            sub = s.declare_subscriber("dtxd/sim/control", lambda m: control.append(json.loads(m.payload.to_bytes())))
+            time.sleep(2.0)
+            sub.undeclare()
+        # 15 Hz on the deadline clock: every period is either a tick or a counted overrun.
+        periods = (control[-1]["tick"] - control[0]["tick"]) + (control[-1]["overruns"] - control[0]["overruns"])
+        assert periods / (control[-1]["time"] - control[0]["time"]) == pytest.approx(15.0, rel=0.15)
+        assert len(control) >= 12
+        assert any(max(m["target"]) == 1.0 for m in control)  # the Constant pattern runs by default
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        assert notes.wait_for("STOPPING=1", 2.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        notes.close()
+    text = log.read_text()
+    assert "torque off on servos [1, 2]" in text
+    assert "[sim run]" in text  # the log carries the robot and the mode
+
+
+def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_model: Path, tmp_path: Path) -> None:
+    # A real optimisation made slow by its settings: 2000 candidates over 60 steps.
+    cfg = tmp_path / "slow.toml"
+    port = PORT + 1
+    cfg.write_text(
+        f'[daemon]\nmodel = "{small_model}"\npattern = "off"\n[control]\nT_control = 60\nN1 = 2000\nN2 = 2000\n'
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dtxd.cli", "--config", str(cfg), "run", "--sim", "--seconds", "40"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    seen: list[tuple[float, dict]] = []
+    try:
+        zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",))
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(seen) < 4:
+            try:
+                with zenoh.open(session_config(zcfg, client=True)) as s:
+                    sub = s.declare_subscriber(
+                        "dtxd/sim/control", lambda m: seen.append((time.monotonic(), json.loads(m.payload.to_bytes())))
+                    )
+                    while time.monotonic() < deadline and len(seen) < 4:
+                        time.sleep(0.1)
+                    sub.undeclare()
+            except zenoh.ZError:  # not listening yet
+                time.sleep(0.5)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+    assert len(seen) >= 4
+    assert seen[-1][1]["overruns"] > 10  # each slow tick is counted, with the periods it skipped
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(seen)]
+    assert min(gaps) > 0.8 / 15  # it skips ahead and never bursts to catch up
+    assert all(m["slack_ms"] < 0 for _, m in seen[1:])
+
+
+def test_the_unit_file_verifies(tmp_path: Path) -> None:
+    import shutil
+
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is not installed")
+    unit = (Path(__file__).parents[1] / "systemd" / "dtxd.service").read_text()
+    # The unit names /opt/dtxd; verify it against this checkout's dtxd instead.
+    exe = Path(sys.executable).with_name("dtxd")
+    local = tmp_path / "dtxd.service"
+    local.write_text(unit.replace("/opt/dtxd/.venv/bin/dtxd", str(exe)))
+    out = subprocess.run([analyze, "verify", str(local)], capture_output=True, text=True)
+    problems = [line for line in (out.stdout + out.stderr).splitlines() if "dtxd.service" in line]
+    assert not problems, problems
