@@ -32,6 +32,14 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", type=Path, default=Path("dtxd-demo"), help="folder for PNG output")
     demo.add_argument("--seed", type=int, default=0, help="world seed (noise)")
 
+    ev = sub.add_parser("eval", help="the paper's experiments on the twin: controllers x target generations")
+    ev.add_argument("--controllers", default="all", help="comma list of type0,1-,2-,3-,1+,2+,3+ or all")
+    ev.add_argument("--targets", default="constant,random", help="comma list of constant,random")
+    ev.add_argument("--minutes", type=float, default=1.0, help="control time per run (default 1)")
+    ev.add_argument("--seed", type=int, default=0, help="world and target seed, the same for every controller")
+    ev.add_argument("--models", type=Path, default=Path("models"), help="folder of the dtxnet-<type>.pt")
+    ev.add_argument("--out", type=Path, default=Path("eval"), help="table, JSON and plots (default eval/)")
+
     target = sub.add_parser("target", help="schedule a hit (client of a running daemon)")
     target.add_argument("--volume", type=float, required=True, help="task state o of the hit, 0..2")
     when = target.add_mutually_exclusive_group(required=True)
@@ -98,6 +106,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         "collect": _collect,
         "calibrate": _calibrate,
         "train": _train,
+        "eval": _eval,
         "target": _client,
         "pattern": _client,
         "estop": _client,
@@ -142,6 +151,19 @@ def _run(args: argparse.Namespace) -> int:
         await daemon.run(stop)
 
     asyncio.run(main())
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from dtxd.evaluate import CONTROLLERS, TARGETS, evaluate
+
+    controllers = list(CONTROLLERS) if args.controllers == "all" else args.controllers.split(",")
+    targets = args.targets.split(",")
+    bad = [c for c in controllers if c not in CONTROLLERS] + [t for t in targets if t not in TARGETS]
+    if bad:
+        raise ValueError(f"unknown controller or target generation: {', '.join(bad)}")
+    evaluate(_load_config(args), controllers, targets, args.minutes, args.seed, args.out, args.models)
+    print((args.out / "results.md").read_text())
     return 0
 
 

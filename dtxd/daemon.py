@@ -80,6 +80,7 @@ class Daemon:
         self.devices: Devices | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dtxnet")
         self.last: dict = {}
+        self.tick_listeners: list = []  # called with each tick's control record (eval records runs)
 
     # -- commands (on the event loop) ------------------------------------------------------
     def on_target(self, payload: bytes) -> dict:
@@ -320,3 +321,5 @@ class Daemon:
             "mode": self.mode,
         }
         self.bridge.publish("control", self.last)
+        for listener in self.tick_listeners:
+            listener(self.last)
