@@ -166,7 +166,8 @@ def evaluate(
     for i, (c, g) in enumerate(runs, 1):
         print(f"eval [{i}/{len(runs)}] {c} under {g} targets, {minutes:g} min ...", file=sys.stderr, flush=True)
         r = run_one(cfg, c, g, minutes * 60.0, seed, models)
-        print(f"  score {r['score']:.4f}  F1 {r['f1']:.2f}  hits {r['n_hits']}  targets {r['n_targets']}", file=sys.stderr)
+        summary = f"score {r['score']:.4f}  F1 {r['f1']:.2f}  hits {r['n_hits']}  targets {r['n_targets']}"
+        print(f"  {summary}", file=sys.stderr)
         results.append(r)
     (out / "results.md").write_text(_table(results))
     _plots(results, out)
