@@ -31,7 +31,7 @@ TARGETS = ("constant", "random")
 STRIP_FOR = (("1-", "constant"), ("3+", "constant"))
 
 
-def _run_daemon(daemon: Daemon, seconds: float) -> None:
+def run_daemon_for(daemon: Daemon, seconds: float) -> None:
     """Run the daemon in a thread of its own until it has controlled for `seconds`."""
     loop = asyncio.new_event_loop()
     stop = asyncio.Event()
@@ -73,7 +73,7 @@ def run_one(cfg: Config, controller: str, targets: str, seconds: float, seed: in
                 frames.append(cv2.resize(snap.frame.value.image, (160, 120), interpolation=cv2.INTER_AREA))
 
     daemon.tick_listeners.append(on_tick)
-    _run_daemon(daemon, seconds)
+    run_daemon_for(daemon, seconds)
     running = [r for r in records if r["mode"] == "run"]
     # The target of tick k was the first of the horizon published at tick k - 1.
     target = np.array([0.0] + [r["target"][0] for r in running[:-1]])

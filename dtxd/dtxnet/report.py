@@ -28,7 +28,8 @@ def loss_curves(histories: dict[str, list[dict]], path: Path) -> None:
             ax.plot(epochs, [r["train"][key] for r in history], color=colour, label=f"{kind} train")
             ax.plot(epochs, [r["val"][key] for r in history], color=colour, ls="--", label=f"{kind} val")
         ax.set_title(key)
-        ax.set_yscale("log")
+        if any(r["train"][key] > 0 for h in histories.values() for r in h):
+            ax.set_yscale("log")  # a type without this loss part has only zeros
         ax.set_xlabel("epoch")
     axes.flat[0].legend(fontsize=7, ncol=2)
     fig.tight_layout()

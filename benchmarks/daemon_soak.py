@@ -1,0 +1,42 @@
+"""A long `dtxd --sim` run at 15 Hz: overruns, deadline slack, compute latency and CPU use."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+from dtxd.config import Config
+from dtxd.daemon import Daemon
+from dtxd.evaluate import run_daemon_for
+
+MINUTES, QUICK_MINUTES = 10.0, 0.25
+
+
+def run(quick: bool = False) -> dict:
+    """The daemon on the twin with the Constant pattern and the shipped 3+, for 10 minutes."""
+    minutes = QUICK_MINUTES if quick else MINUTES
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern="constant"))
+    daemon = Daemon(cfg, sim=True, seed=0)
+    records: list[dict] = []
+    daemon.tick_listeners.append(records.append)
+    cpu0, wall0 = os.times(), time.monotonic()
+    run_daemon_for(daemon, minutes * 60.0)
+    cpu1, wall = os.times(), time.monotonic() - wall0
+    slack = np.array([r["slack_ms"] for r in records])
+    compute = np.array([r["compute_ms"] for r in records])
+    return {
+        "minutes": minutes,
+        "ticks": len(records),
+        "overruns": records[-1]["overruns"] if records else None,
+        "slack_ms_p1": float(np.percentile(slack, 1)),
+        "slack_ms_median": float(np.median(slack)),
+        "compute_ms_p50": float(np.median(compute)),
+        "compute_ms_p99": float(np.percentile(compute, 99)),
+        "cpu_percent_of_one_core": 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall,
+        "note": "world, three twins, drivers, DTXNET and Zenoh in one process; CPU includes the twins",
+        "targets": {"overruns_max": 0},
+    }
