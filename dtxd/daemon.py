@@ -16,6 +16,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -323,3 +324,32 @@ class Daemon:
         self.bridge.publish("control", self.last)
         for listener in self.tick_listeners:
             listener(self.last)
+
+
+@contextlib.contextmanager
+def running_in_thread(daemon: Daemon, start_timeout: float = 120.0):
+    """Run the daemon on an event loop of its own in a thread; yield once it controls, stop on exit."""
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    errors: list[BaseException] = []
+
+    def serve() -> None:
+        try:
+            loop.run_until_complete(daemon.run(stop))
+        except BaseException as exc:
+            errors.append(exc)
+
+    thread = threading.Thread(target=serve, name="dtxd-daemon", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + start_timeout
+    while daemon.mode != "run" and not errors and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        if daemon.mode != "run":
+            raise RuntimeError(f"the daemon did not start: {errors[0] if errors else daemon.mode}")
+        yield daemon
+    finally:
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(timeout=30)
+    if errors:
+        raise errors[0]

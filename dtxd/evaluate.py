@@ -8,11 +8,9 @@ shipped checkpoints. Every tick is recorded; the metrics are those of `dtxd.metr
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import json
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -20,7 +18,7 @@ import cv2
 import numpy as np
 
 from dtxd.config import Config
-from dtxd.daemon import Daemon
+from dtxd.daemon import Daemon, running_in_thread
 from dtxd.dtxnet.checkpoint import file_hash
 from dtxd.metrics import score
 from dtxd.random_control import RandomController
@@ -32,27 +30,9 @@ STRIP_FOR = (("1-", "constant"), ("3+", "constant"))
 
 
 def run_daemon_for(daemon: Daemon, seconds: float) -> None:
-    """Run the daemon in a thread of its own until it has controlled for `seconds`."""
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    errors: list[BaseException] = []
-
-    def serve() -> None:
-        try:
-            loop.run_until_complete(daemon.run(stop))
-        except BaseException as exc:
-            errors.append(exc)
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 120
-    while daemon.mode != "run" and not errors and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(seconds)
-    loop.call_soon_threadsafe(stop.set)
-    thread.join(timeout=30)
-    if errors:
-        raise errors[0]
+    """Run the daemon until it has controlled for `seconds`."""
+    with running_in_thread(daemon):
+        time.sleep(seconds)
 
 
 def run_one(cfg: Config, controller: str, targets: str, seconds: float, seed: int, models: Path) -> dict:

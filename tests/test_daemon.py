@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import dataclasses
 import json
 import os
-import threading
 import time
 from pathlib import Path
 
@@ -19,7 +16,7 @@ from dtxd.bridge import ZenohConfig, session_config
 from dtxd.cli import main
 from dtxd.client import ClientError, request
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon
+from dtxd.daemon import Daemon, running_in_thread
 
 PORT = 17447 + os.getpid() % 1000
 
@@ -33,37 +30,9 @@ def zcfg() -> ZenohConfig:
 def daemon(small_model, zcfg):
     """`dtxd run --sim` in a thread of this process, until the module's tests are done."""
     cfg = dataclasses.replace(Config(), daemon=DaemonConfig(model=str(small_model), pattern="off"), zenoh=zcfg)
-    with running_daemon(cfg) as d:
+    with running_in_thread(Daemon(cfg, sim=True, seed=1)) as d:
         yield d
     assert d.devices.bus.state.value == "finalized"  # closed: torque off on the way out
-
-
-@contextlib.contextmanager
-def running_daemon(cfg: Config):
-    """A Daemon on the twin, run by its own event loop in a thread; stopped on exit."""
-    d = Daemon(cfg, sim=True, seed=1)
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    errors: list[BaseException] = []
-
-    def serve() -> None:
-        try:
-            loop.run_until_complete(d.run(stop))
-        except BaseException as exc:
-            errors.append(exc)
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
-    while d.mode != "run" and time.monotonic() < deadline and not errors:
-        time.sleep(0.1)
-    assert d.mode == "run", f"daemon did not start: {errors}"
-    try:
-        yield d
-    finally:
-        loop.call_soon_threadsafe(stop.set)
-        thread.join(timeout=15)
-    assert not thread.is_alive() and not errors
 
 
 def _collect(zcfg: ZenohConfig, key: str, seconds: float) -> list[dict]:
