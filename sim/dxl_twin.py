@@ -299,12 +299,15 @@ class DxlBusTwin:
         except KeyError:
             return None
 
-    def _reply(self, servo: ServoTwin, error: int, params: bytes = b"", instruction: int = 0) -> None:
+    def _reply(
+        self, servo: ServoTwin, error: int, params: bytes = b"", instruction: int = 0, reply_id: int | None = None
+    ) -> None:
         level = servo.get("status_return_level")
         if instruction != p.PING and (level == 0 or (level == 1 and instruction != p.READ)):
             return
         time.sleep(servo.get("return_delay_time") * 2e-6)
-        reply = self.faults.mangle(p.status_packet(servo.dxl_id, error | servo.alert, params))
+        dxl_id = servo.dxl_id if reply_id is None else reply_id
+        reply = self.faults.mangle(p.status_packet(dxl_id, error | servo.alert, params))
         if reply is not None:
             os.write(self._master, reply)
 
@@ -380,9 +383,12 @@ class DxlBusTwin:
 
     def _reboot(self, pk: p.Packet) -> None:
         for s in self._targets(pk):
-            if pk.dxl_id != p.BROADCAST_ID:
-                self._reply(s, 0, b"", p.REBOOT)
+            # The status goes out as the reboot starts (alert bit still set); the RAM is reset
+            # before it is sent, so whoever reads the reply finds the servo already rebooted.
+            alert = s.alert
             s.reset_ram()
+            if pk.dxl_id != p.BROADCAST_ID:
+                self._reply(s, alert, b"", p.REBOOT)
 
     def _factory_reset(self, pk: p.Packet) -> None:
         option = pk.params[0] if pk.params else 0xFF
@@ -390,13 +396,14 @@ class DxlBusTwin:
             if s.get("torque_enable"):
                 self._reply(s, p.ERR_ACCESS, b"", p.FACTORY_RESET)
                 continue
-            self._reply(s, 0, b"", p.FACTORY_RESET)
             keep = {"id": s.get("id"), "baud_rate": s.get("baud_rate")}
             s.reset_ram(eeprom=True)
             if option in (0x01, 0x02):
                 s.set("id", keep["id"])
             if option == 0x02:
                 s.set("baud_rate", keep["baud_rate"])
+            # Reset first, as for REBOOT, but answer under the ID the command was sent to.
+            self._reply(s, 0, b"", p.FACTORY_RESET, reply_id=keep["id"])
 
 
 def _listed_ids(pk: p.Packet) -> list[int]:
