@@ -8,12 +8,11 @@ Every driver (servo bus, camera, microphone) moves through the same states:
 
 Subclasses implement the `_on_*` hooks; the base class checks the transitions, records the
 error reason and makes `close()` best-effort. Samples are delivered from the driver's own
-thread to listeners; `SampleBridge` hands them to an asyncio loop without blocking it.
+thread to listeners, which must hand them on without blocking (the state cache takes a lock).
 """
 
 from __future__ import annotations
 
-import asyncio
 import enum
 import logging
 import threading
@@ -177,24 +176,3 @@ class Driver(ABC):
         for listener in self._listeners:
             listener(sample)
         return sample
-
-
-class SampleBridge:
-    """Hands samples from a driver's thread to an asyncio queue; drops the oldest when full.
-
-    Drops are counted (`dropped`), never silent: a slow consumer shows up in the counters.
-    """
-
-    def __init__(self, loop: asyncio.AbstractEventLoop, maxsize: int = 64) -> None:
-        self._loop = loop
-        self.queue: asyncio.Queue[Sample] = asyncio.Queue(maxsize)
-        self.dropped = 0
-
-    def __call__(self, sample: Sample) -> None:
-        self._loop.call_soon_threadsafe(self._put, sample)
-
-    def _put(self, sample: Sample) -> None:
-        if self.queue.full():
-            self.queue.get_nowait()
-            self.dropped += 1
-        self.queue.put_nowait(sample)

@@ -379,10 +379,6 @@ class XM430Driver(Driver):
         self._state = State.ACTIVE
         self._error = None
 
-    def hardware_errors(self) -> dict[int, int]:
-        """Hardware Error Status of every servo, by ID (0 = healthy)."""
-        return self._on_bus(lambda: {i: self._read1(i, ADDR_HARDWARE_ERROR) for i in self.config.ids})
-
     def reboot(self, dxl_id: int) -> None:
         """Reboot one servo (clears a hardware error); the driver returns to INACTIVE.
 

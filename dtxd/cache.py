@@ -1,8 +1,9 @@
-"""The state cache: the newest samples of every sensor, keyed by host monotonic time.
+"""The state cache: the newest camera frames and the audio, keyed by host monotonic time.
 
-Drivers call the `on_*` listeners from their own threads; the control side asks for a
-`Snapshot` at a tick time t: the newest joint reading and camera frame at or before t, each
-with its age, and the audio window that ends at t (from the microphone driver's ring buffer).
+The camera driver calls `on_frame` from its own thread; the control side asks for a
+`Snapshot` at a tick time t: the newest frame at or before t, with its age, and the audio
+window that ends at t (from the microphone driver's ring buffer). Joint readings need no
+cache: the control task reads the bus itself, at the tick (read -> update -> write).
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ class Snapshot:
     """What the sensors said at time t."""
 
     t: float
-    joints: Sample | None
     frame: Sample | None
     audio: AudioWindow | None
 
@@ -31,17 +31,12 @@ class Snapshot:
 
 
 class StateCache:
-    """Ring buffers of joint readings and camera frames, and the audio window function."""
+    """A ring buffer of camera frames, and the audio window function."""
 
     def __init__(self, audio_window: Callable[[float, int], AudioWindow] | None = None, depth: int = 32) -> None:
         self._lock = threading.Lock()
-        self._joints: deque[Sample] = deque(maxlen=depth)
         self._frames: deque[Sample] = deque(maxlen=depth)
         self._audio_window = audio_window
-
-    def on_joints(self, sample: Sample) -> None:
-        with self._lock:
-            self._joints.append(sample)
 
     def on_frame(self, sample: Sample) -> None:
         with self._lock:
@@ -55,9 +50,8 @@ class StateCache:
         return None
 
     def snapshot(self, t: float, audio_samples: int = 0) -> Snapshot:
-        """The newest joint reading and frame at or before t, and `audio_samples` ending at t."""
+        """The newest frame at or before t, and `audio_samples` ending at t."""
         with self._lock:
-            joints = self._newest(self._joints, t)
             frame = self._newest(self._frames, t)
         audio = self._audio_window(t, audio_samples) if self._audio_window and audio_samples else None
-        return Snapshot(t, joints, frame, audio)
+        return Snapshot(t, frame, audio)

@@ -119,7 +119,11 @@ class Daemon:
             "estop": self.safety.estopped,
             "pending_targets": len(self.timeline.pending(time.monotonic())),
             "uptime": time.monotonic() - self.started,
-            "counters": {**self.counters, "commands_rejected": self.bridge.rejected if self.bridge else 0},
+            "counters": {
+                **self.counters,
+                "commands_rejected": self.bridge.rejected if self.bridge else 0,
+                "commands_clamped": self.safety.clamped,
+            },
             "drivers": drivers,
             "control": dataclasses.asdict(self.cfg.control),
             "versions": versions(),
