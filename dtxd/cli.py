@@ -33,12 +33,13 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="world seed (noise)")
 
     ev = sub.add_parser("eval", help="the paper's experiments on the twin: controllers x target generations")
-    ev.add_argument("--controllers", default="all", help="comma list of type0,1-,2-,3-,1+,2+,3+ or all")
+    ev.add_argument("--controllers", default="all", help="comma list of type0,1-,2-,3-,1+,2+,3+,oracle or all")
     ev.add_argument("--targets", default="constant,random", help="comma list of constant,random")
     ev.add_argument("--minutes", type=float, default=1.0, help="control time per run (default 1)")
     ev.add_argument("--seed", type=int, default=0, help="world and target seed, the same for every controller")
     ev.add_argument("--models", type=Path, default=Path("models"), help="folder of the dtxnet-<type>.pt")
     ev.add_argument("--out", type=Path, default=Path("eval"), help="table, JSON and plots (default eval/)")
+    ev.add_argument("--oracle-samples", type=int, default=48, help="world rollouts per tick of the oracle (48)")
 
     target = sub.add_parser("target", help="schedule a hit (client of a running daemon)")
     target.add_argument("--volume", type=float, required=True, help="task state o of the hit, 0..2")
@@ -162,7 +163,10 @@ def _eval(args: argparse.Namespace) -> int:
     bad = [c for c in controllers if c not in CONTROLLERS] + [t for t in targets if t not in TARGETS]
     if bad:
         raise ValueError(f"unknown controller or target generation: {', '.join(bad)}")
-    evaluate(_load_config(args), controllers, targets, args.minutes, args.seed, args.out, args.models)
+    from dtxd.oracle import OracleConfig
+
+    oracle = OracleConfig(samples=args.oracle_samples, seed=args.seed)
+    evaluate(_load_config(args), controllers, targets, args.minutes, args.seed, args.out, args.models, oracle)
     print((args.out / "results.md").read_text())
     return 0
 

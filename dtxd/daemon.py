@@ -36,7 +36,7 @@ from dtxd.notify import sd_notify
 from dtxd.perception.image import ImagePipeline
 from dtxd.perception.sound import band_peak
 from dtxd.safety import Safety, SafetyConfig
-from dtxd.timeline import Pattern, Target, Timeline, make_pattern
+from dtxd.timeline import Pattern, Timeline, make_pattern, next_horizon
 from dtxd.versions import versions
 
 log = logging.getLogger("dtxd")
@@ -67,11 +67,7 @@ class Daemon:
         self.model_hash = file_hash(Path(cfg.daemon.model))
         self.controller = DTXNetController(self.checkpoint, cfg.control)
         self.calibration = cfg.sound.calibration() or self.checkpoint.calibration
-        self.safety = Safety(
-            SafetyConfig(
-                torque_limit=cfg.xm430.torque_limit, theta_min=cfg.babble.theta_min, theta_max=cfg.babble.theta_max
-            )
-        )
+        self.safety = Safety(SafetyConfig.of(cfg))
         self.timeline = Timeline()
         start = cfg.daemon.pattern if cfg.daemon.pattern != "auto" else ("constant" if sim else "off")
         self.pattern: Pattern = make_pattern(start, cfg.collect.rate, seed)
@@ -256,11 +252,7 @@ class Daemon:
                     self.bridge.publish("event/hit", {"time": time.time(), "volume": o, "v": v, "tick": k})
                 loud = o > 0
 
-                ahead = self.pattern.next(k + T)  # decided T_control steps ahead, as in the paper
-                if ahead > 0:
-                    self.timeline.add(Target(t + T * period, ahead))
-                self.timeline.forget_before(t - 1.0)
-                horizon = self.timeline.horizon(t, period, T)
+                horizon = next_horizon(self.timeline, self.pattern, k, t, period, T)
 
                 started = time.perf_counter()
                 result = None

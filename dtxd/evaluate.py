@@ -19,14 +19,16 @@ import numpy as np
 
 from dtxd.config import Config
 from dtxd.daemon import Daemon, running_in_thread
-from dtxd.dtxnet.checkpoint import file_hash
+from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
 from dtxd.metrics import score
+from dtxd.oracle import OracleConfig, run_oracle
 from dtxd.random_control import RandomController
 from dtxd.versions import versions
 
-CONTROLLERS = ("type0", "1-", "2-", "3-", "1+", "2+", "3+")
+TYPES = ("1-", "2-", "3-", "1+", "2+", "3+")
+CONTROLLERS = ("type0", *TYPES, "oracle")
 TARGETS = ("constant", "random")
-STRIP_FOR = (("1-", "constant"), ("3+", "constant"))
+STRIP_FOR = (("1-", "constant"), ("3+", "constant"), ("oracle", "constant"))  # time plots; frames where filmed
 
 
 def run_daemon_for(daemon: Daemon, seconds: float) -> None:
@@ -35,9 +37,8 @@ def run_daemon_for(daemon: Daemon, seconds: float) -> None:
         time.sleep(seconds)
 
 
-def run_one(cfg: Config, controller: str, targets: str, seconds: float, seed: int, models: Path) -> dict:
-    """One controller under one target generation: per-tick records and its scores."""
-    model = models / f"dtxnet-{'3+' if controller == 'type0' else controller}.pt"
+def _daemon_run(cfg: Config, controller: str, targets: str, seconds: float, seed: int, model: Path):
+    """Records (and, for the frame strips, camera frames) of one run of the daemon on the twin."""
     cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, model=str(model), pattern=targets))
     daemon = Daemon(cfg, sim=True, seed=seed)
     if controller == "type0":
@@ -54,6 +55,25 @@ def run_one(cfg: Config, controller: str, targets: str, seconds: float, seed: in
 
     daemon.tick_listeners.append(on_tick)
     run_daemon_for(daemon, seconds)
+    return records, frames
+
+
+def _nan_none(x: np.ndarray) -> list:
+    """A list for JSON, None where x is NaN."""
+    return [None if np.isnan(v) else float(v) for v in x]
+
+
+def run_one(
+    cfg: Config, controller: str, targets: str, seconds: float, seed: int, models: Path, oracle: OracleConfig
+) -> dict:
+    """One controller under one target generation: per-tick records and its scores."""
+    # Type 0 and the oracle use no DTXNET; the 3+ checkpoint still gives the daemon its calibration.
+    model = models / f"dtxnet-{controller if controller in TYPES else '3+'}.pt"
+    if controller == "oracle":
+        calibration = cfg.sound.calibration() or Checkpoint(model).calibration
+        records, frames = run_oracle(cfg, calibration, targets, seconds, seed, oracle), []
+    else:
+        records, frames = _daemon_run(cfg, controller, targets, seconds, seed, model)
     running = [r for r in records if r["mode"] == "run"]
     # The target of tick k was the first of the horizon published at tick k - 1.
     target = np.array([0.0] + [r["target"][0] for r in running[:-1]])
@@ -64,14 +84,14 @@ def run_one(cfg: Config, controller: str, targets: str, seconds: float, seed: in
     return {
         "controller": controller,
         "targets": targets,
-        "model": model.name,
-        "model_sha256": file_hash(model),
+        "model": "the MuJoCo world" if controller == "oracle" else model.name,
+        "model_sha256": None if controller == "oracle" else file_hash(model),
         "ticks": len(running),
         "overruns": records[-1]["overruns"] if records else 0,
         "latency_ms_p50": float(np.median(compute)),
         "latency_ms_p99": float(np.percentile(compute, 99)),
         **s.as_dict(),
-        "_series": {"target": target, "measured": measured, "predicted": predicted},
+        "series": {"target": target.tolist(), "measured": measured.tolist(), "predicted": _nan_none(predicted)},
         "_frames": frames,
     }
 
@@ -112,7 +132,7 @@ def _plots(results: list[dict], out: Path) -> None:
     for r in results:
         if (r["controller"], r["targets"]) not in STRIP_FOR:
             continue
-        series = r["_series"]
+        series = {k: np.asarray(v, float) for k, v in r["series"].items()}
         t = np.arange(len(series["target"])) / 15.0
         fig, ax = plt.subplots(figsize=(11, 3.5))
         ax.plot(t, series["target"], "k", drawstyle="steps-mid", label="target")
@@ -137,15 +157,25 @@ def _plots(results: list[dict], out: Path) -> None:
 
 
 def evaluate(
-    cfg: Config, controllers: list[str], targets: list[str], minutes: float, seed: int, out: Path, models: Path
+    cfg: Config,
+    controllers: list[str],
+    targets: list[str],
+    minutes: float,
+    seed: int,
+    out: Path,
+    models: Path,
+    oracle: OracleConfig | None = None,
 ) -> list[dict]:
     """Every controller under every target generation; writes the table, JSON and plots."""
     out.mkdir(parents=True, exist_ok=True)
-    results = []
+    oracle = oracle or OracleConfig(seed=seed)
+    results, started = [], time.monotonic()
     runs = [(c, g) for g in targets for c in controllers]
     for i, (c, g) in enumerate(runs, 1):
         print(f"eval [{i}/{len(runs)}] {c} under {g} targets, {minutes:g} min ...", file=sys.stderr, flush=True)
-        r = run_one(cfg, c, g, minutes * 60.0, seed, models)
+        t0 = time.monotonic()
+        r = run_one(cfg, c, g, minutes * 60.0, seed, models, oracle)
+        r["wall_s"] = time.monotonic() - t0
         summary = f"score {r['score']:.4f}  F1 {r['f1']:.2f}  hits {r['n_hits']}  targets {r['n_targets']}"
         print(f"  {summary}", file=sys.stderr)
         results.append(r)
@@ -155,6 +185,8 @@ def evaluate(
     doc = {
         "seed": seed,
         "minutes": minutes,
+        "wall_s": time.monotonic() - started,
+        "oracle": dataclasses.asdict(oracle),
         "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=list)),
         "versions": versions(),
         "results": public,

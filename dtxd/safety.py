@@ -17,6 +17,11 @@ class SafetyConfig:
     push_back: float = 0.1  # N m towards the inside past a soft limit (the collection's du_max)
     safe_torque: float = 0.0  # N m held in safe mode (stale sensors)
 
+    @classmethod
+    def of(cls, cfg) -> SafetyConfig:
+        """The limits of a whole dtxd `Config`: the servos' torque limit, the babbling's soft limits."""
+        return cls(torque_limit=cfg.xm430.torque_limit, theta_min=cfg.babble.theta_min, theta_max=cfg.babble.theta_max)
+
 
 class Safety:
     """Clamps commands, pushes back past the soft limits, and holds the e-stop."""

@@ -69,6 +69,15 @@ class Timeline:
             del self._targets[:i]
 
 
+def next_horizon(timeline: Timeline, pattern: Pattern, k: int, t: float, period: float, steps: int) -> np.ndarray:
+    """Tick k at time t: add the pattern's hit `steps` ahead (as the paper decides it), then the horizon."""
+    ahead = pattern.next(k + steps)
+    if ahead > 0:
+        timeline.add(Target(t + steps * period, ahead))
+    timeline.forget_before(t - 1.0)
+    return timeline.horizon(t, period, steps)
+
+
 class Pattern:
     """A built-in target generator, asked once per tick for the tick T_control steps ahead."""
 

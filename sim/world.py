@@ -6,6 +6,8 @@ reach it through this API; nothing here knows about Dynamixel packets or RealSen
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import os
 import weakref
 from dataclasses import dataclass
@@ -100,6 +102,19 @@ class World:
         self.impacts: list[ImpactEvent] = []
         self._touching = False
         self._last_touch = -np.inf
+
+    def copy_from(self, other: World) -> None:
+        """Take over `other`'s whole state (physics, drum, contact tracking): a planner's copy.
+
+        Both worlds must have the same parameters. The drum's noise generator is copied too, so
+        the copy hears exactly what the original will hear under the same commands.
+        """
+        mujoco.mj_copyData(self.data, self.model, other.data)
+        self._synth = copy.deepcopy(other._synth)
+        self._audio = []
+        # A strike still in contact keeps adding impulse to the newest event.
+        self.impacts = [dataclasses.replace(other.impacts[-1])] if other.impacts else []
+        self._touching, self._last_touch = other._touching, other._last_touch
 
     def close(self) -> None:
         """Release the offscreen renderer now rather than at exit."""

@@ -182,3 +182,17 @@ def test_camera_sees_a_light_arm_on_black_that_moves_with_it(world: World) -> No
     world.reset(angle=(0.2, 0.8))
     mask_after = _silhouette(world.render())
     assert (mask_before ^ mask_after).sum() > 1000
+
+
+def test_a_copied_world_sees_exactly_what_the_original_will() -> None:
+    world, twin = World(seed=3), World(seed=99)
+    world.reset(angle=(-0.3, 0.0), velocity=(3.0, 0.0))  # thrown at the drum
+    world.step((0.0, 0.0))
+    twin.copy_from(world)
+    world.pull_audio()
+    a = _run(world, (0.1, -0.1), 10)
+    b = _run(twin, (0.1, -0.1), 10)
+    assert a, "the thrown arm must strike after the copy"
+    assert [(e.time, e.normal_speed, e.impulse) for e in a] == [(e.time, e.normal_speed, e.impulse) for e in b]
+    np.testing.assert_array_equal(world.joint_state().angle, twin.joint_state().angle)
+    np.testing.assert_array_equal(world.pull_audio(), twin.pull_audio())

@@ -1,0 +1,190 @@
+"""The oracle of `dtxd eval`: sampling-based MPC with the true MuJoCo world as the model.
+
+It aims at the same targets over the same horizon as DTXNET (T_control steps, L_control with
+the same alpha), but it predicts o by simulating copies of the twin's world state: the arm,
+the drum's sound, the band peak and the calibration, exactly what produces the measured o.
+It shows how close to the best a learned model gets. Where no target is in sight every quiet
+sequence costs the same, so a tiny extra cost pulls the arm back to its start pose, where a
+swing at the drum fits in the horizon (otherwise it drifts to the soft limits and misses).
+It runs in lockstep with the world (the world waits while it plans), so its planning time
+never delays the arm.
+
+Each tick keeps the daemon's timing: u(0) is the command already being applied, and the plan
+chooses u(1..T_control-1), of which u(1) is sent at the next tick.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from dtxd.config import Config
+from dtxd.dtxnet.control import ControlConfig, ControlStep
+from dtxd.metrics import control_loss
+from dtxd.perception.sound import band_peak
+from dtxd.perception.task import SoundCalibration
+from dtxd.safety import Safety, SafetyConfig
+from dtxd.timeline import Timeline, make_pattern, next_horizon
+from sim.world import World
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    """How hard the oracle searches each tick."""
+
+    samples: int = 48  # rollouts of the true world per tick, in two rounds
+    sigma: float = 0.1  # N m, spread of the first round's perturbations (halved in the second)
+    ready: float = 1e-3  # weight per rad^2 of the final angles' distance from the start pose
+    seed: int = 0  # of the perturbations
+
+    def __post_init__(self) -> None:
+        if self.samples < 8 or self.sigma <= 0:
+            raise ValueError(f"oracle needs samples >= 8 and sigma > 0, got {self}")
+
+
+class Oracle:
+    """Plans command sequences by rolling out copies of a `World`."""
+
+    def __init__(
+        self,
+        world: World,
+        control: ControlConfig,
+        safety: SafetyConfig,
+        calibration: SoundCalibration,
+        window: int,
+        config: OracleConfig,
+    ) -> None:
+        self.control, self.calibration, self.window, self.config = control, calibration, window, config
+        # The rollouts pass each command through the same safety layer as the real ones.
+        self._safety = Safety(safety)
+        self._sim = World(world.params)
+        self._rng = np.random.default_rng(config.seed)
+        c = control
+        self._levels = np.linspace(c.u_min, c.u_max, c.N1 - 1)
+        self._previous = np.zeros((c.T_control, 2))
+
+    def predict(self, world: World, audio: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """o(1..T) of the sequence u (T, motors) from the world's state, and the final angles.
+
+        `audio` is what the microphone heard up to now.
+        """
+        sim, fs = self._sim, world.params.sound.sample_rate
+        sim.copy_from(world)
+        heard, o = audio[-self.window :], np.zeros(len(u))
+        for i, u_i in enumerate(u):
+            sim.step(u_i if i == 0 else self._safety.filter(u_i, sim.joint_state().angle))
+            heard = np.concatenate([heard, sim.pull_audio()])[-self.window :]
+            o[i] = self.calibration.task_state(band_peak(heard, fs))
+        return o, sim.joint_state().angle
+
+    def _candidates(self, u0: np.ndarray, n: int, centre: np.ndarray, sigma: float) -> np.ndarray:
+        """n sequences starting with u0: `centre` perturbed by Gaussian noise of `sigma`, clipped."""
+        c = self.control
+        u = centre[None] + sigma * self._rng.standard_normal((n, *centre.shape))
+        u = np.clip(u, c.u_min, c.u_max)
+        u[:, 0] = u0
+        return u
+
+    def _switches(self, u0: np.ndarray, n: int) -> np.ndarray:
+        """n bang-bang-like sequences: a random command a, then from a random step on a random b."""
+        c = self.control
+        a, b = (self._rng.uniform(c.u_min, c.u_max, (n, 1, 2)) for _ in range(2))
+        switch = self._rng.integers(1, c.T_control, (n, 1, 1))
+        u = np.where(np.arange(c.T_control)[None, :, None] < switch, a, b)
+        u[:, 0] = u0
+        return u
+
+    @staticmethod
+    def _retimed(u: np.ndarray) -> np.ndarray:
+        """u one step later and one step earlier (u(0) kept): the same swing, landing at another tick."""
+        later = np.concatenate([u[:2], u[1:-1]])
+        earlier = np.concatenate([u[:1], u[2:], u[-1:]])
+        return np.stack([later, earlier])
+
+    def step(self, world: World, audio: np.ndarray, u0: np.ndarray, target: np.ndarray) -> ControlStep:
+        """One tick: the world now, the audio heard so far, the command being applied, o_target(1..T)."""
+        c, cfg = self.control, self.config
+        shifted = np.concatenate([[u0], self._previous[2:], self._previous[-1:]])
+        constants = np.repeat(self._levels[:, None, None], c.T_control, axis=1) * np.ones((1, 1, 2))
+        constants[:, 0] = u0
+        first = cfg.samples // 2 - len(constants) - 1
+        batch = np.concatenate(
+            [
+                shifted[None],
+                constants,
+                self._candidates(u0, first // 3, shifted, cfg.sigma),
+                self._switches(u0, first - first // 3),
+            ]
+        )
+        best_u, best_o, best_loss = self._best(world, audio, batch, target)
+        retimed = self._retimed(best_u)
+        second = np.concatenate(
+            [retimed, self._candidates(u0, cfg.samples - len(batch) - len(retimed), best_u, cfg.sigma / 2)]
+        )
+        u, o, loss = self._best(world, audio, second, target)
+        if loss < best_loss:
+            best_u, best_o, best_loss = u, o, loss
+        self._previous = best_u
+        return ControlStep(best_u[1].copy(), best_u.copy(), best_o, best_loss, 0.0, batch, second)
+
+    def _best(self, world: World, audio: np.ndarray, batch: np.ndarray, target: np.ndarray):
+        losses, outs = [], []
+        for u in batch:
+            o, angle = self.predict(world, audio, u)
+            outs.append(o)
+            losses.append(control_loss(target, o, self.control.alpha) + self.config.ready * float(angle @ angle))
+        k = int(np.argmin(losses))
+        return batch[k], outs[k], losses[k]
+
+
+def run_oracle(
+    cfg: Config,
+    calibration: SoundCalibration,
+    targets: str,
+    seconds: float,
+    seed: int,
+    oracle: OracleConfig | None = None,
+) -> list[dict]:
+    """Control the twin's world in lockstep with the oracle; one record per tick, as the daemon's."""
+    world = World(seed=seed)
+    period, T = 1.0 / cfg.collect.rate, cfg.control.T_control
+    if cfg.collect.rate != world.params.control_rate:
+        rate = world.params.control_rate
+        raise ValueError(f"the oracle steps the twin one period per tick: collect.rate must be {rate} Hz")
+    window = cfg.sound.window
+    safety = Safety(SafetyConfig.of(cfg))
+    planner = Oracle(world, cfg.control, safety.config, calibration, window, oracle or OracleConfig(seed=seed))
+    timeline, pattern = Timeline(), make_pattern(targets, cfg.collect.rate, seed)
+    audio, u_next, records = np.zeros(window, np.float32), np.zeros(2), []
+    ticks = round(seconds * cfg.collect.rate)
+    for k in range(ticks):
+        t = world.time
+        v = band_peak(audio[-window:], world.params.sound.sample_rate)
+        u = safety.filter(u_next, world.joint_state().angle)
+        horizon = next_horizon(timeline, pattern, k, t, period, T)
+        started = time.perf_counter()
+        result = planner.step(world, audio, u, horizon)
+        compute = time.perf_counter() - started
+        u_next = result.u_send
+        world.step(u)
+        audio = np.concatenate([audio, world.pull_audio()])[-window:]
+        records.append(
+            {
+                "tick": k,
+                "target": horizon.tolist(),
+                "predicted": result.o_pred.tolist(),
+                "measured": float(calibration.task_state(v)),
+                "command": u.tolist(),
+                "loss": result.loss,
+                "compute_ms": 1e3 * compute,
+                "overruns": 0,
+                "mode": "run",
+            }
+        )
+        if (k + 1) % max(1, ticks // 10) == 0 or k + 1 == ticks:
+            print(f"  oracle {k + 1}/{ticks} ticks", file=sys.stderr, flush=True)
+    world.close()
+    return records
