@@ -11,7 +11,16 @@ from pathlib import Path
 
 from benchmarks.machine import describe
 
-BENCHMARKS = ("sim_speed", "bus_cycle", "camera_latency", "mic_latency", "train_speed", "control_step", "daemon_soak")
+BENCHMARKS = (
+    "sim_speed",
+    "bus_cycle",
+    "camera_latency",
+    "mic_latency",
+    "train_speed",
+    "control_step",
+    "eval_wall",
+    "daemon_soak",
+)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""A long `dtxd --sim` run at 15 Hz: overruns, deadline slack, compute latency and CPU use."""
+"""A long `dtxd --sim` run at 15 Hz: overruns, deadline slack, compute and sensor-to-command latency, CPU use."""
 
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ def run(quick: bool = False) -> dict:
     cpu1, wall = os.times(), time.monotonic() - wall0
     slack = np.array([r["slack_ms"] for r in records])
     compute = np.array([r["compute_ms"] for r in records])
+    latency = np.array([r["sensor_to_command_ms"] for r in records if r["sensor_to_command_ms"] is not None])
     return {
         "minutes": minutes,
         "ticks": len(records),
@@ -36,7 +37,13 @@ def run(quick: bool = False) -> dict:
         "slack_ms_median": float(np.median(slack)),
         "compute_ms_p50": float(np.median(compute)),
         "compute_ms_p99": float(np.percentile(compute, 99)),
+        "sensor_to_command_ms_p50": float(np.median(latency)),
+        "sensor_to_command_ms_p99": float(np.percentile(latency, 99)),
         "cpu_percent_of_one_core": 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall,
-        "note": "world, three twins, drivers, DTXNET and Zenoh in one process; CPU includes the twins",
+        "note": (
+            "world, three twins, drivers, DTXNET and Zenoh in one process; CPU includes the twins. Sensor to"
+            " command: from the capture of the camera frame a command was computed from to its write, one"
+            " period later by design (u_opt(i=1))"
+        ),
         "targets": {"overruns_max": 0},
     }

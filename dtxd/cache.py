@@ -1,9 +1,11 @@
 """The state cache: the newest camera frames and the audio, keyed by host monotonic time.
 
 The camera driver calls `on_frame` from its own thread; the control side asks for a
-`Snapshot` at a tick time t: the newest frame at or before t, with its age, and the audio
-window that ends at t (from the microphone driver's ring buffer). Joint readings need no
-cache: the control task reads the bus itself, at the tick (read -> update -> write).
+`Snapshot` at a tick time t: the newest frame captured at or before t, with its age, and the
+audio window that ends at t (from the microphone driver's ring buffer, which maps the sample
+clock onto the host clock itself). A frame's capture time is its device timestamp mapped onto
+the host clock by a `ClockMap`, so its age counts the transport delay too. Joint readings need
+no cache: the control task reads the bus itself, at the tick (read -> update -> write).
 """
 
 from __future__ import annotations
@@ -17,6 +19,29 @@ from drivers.base import Sample
 from drivers.mic import AudioWindow
 
 
+class ClockMap:
+    """Maps a device clock onto the host monotonic clock: host = device + offset.
+
+    Every sample arrives after it was taken, so host arrival - device time is the offset plus
+    a transport delay >= 0; the smallest such value seen in the last `window` seconds is the
+    estimate. A device clock that jumps (a reset, a paused twin) is followed within `window`.
+    """
+
+    def __init__(self, window: float = 2.0) -> None:
+        self.window = window
+        self._seen: deque[tuple[float, float]] = deque()  # (host arrival, host - device), increasing
+
+    def update(self, host_time: float, device_time: float) -> float:
+        """Account for one arrival; returns its capture time on the host clock (<= host_time)."""
+        offset = host_time - device_time
+        while self._seen and self._seen[-1][1] >= offset:
+            self._seen.pop()  # a monotonic deque: older, larger offsets can never be the minimum again
+        self._seen.append((host_time, offset))
+        while host_time - self._seen[0][0] > self.window:
+            self._seen.popleft()
+        return device_time + self._seen[0][1]
+
+
 @dataclass(frozen=True)
 class Snapshot:
     """What the sensors said at time t."""
@@ -24,34 +49,32 @@ class Snapshot:
     t: float
     frame: Sample | None
     audio: AudioWindow | None
+    frame_time: float = float("-inf")  # host clock time at which `frame` was captured
 
-    def age(self, sample: Sample | None) -> float:
-        """Seconds since the sample's host time (inf for none)."""
-        return float("inf") if sample is None else self.t - sample.host_time
+    @property
+    def frame_age(self) -> float:
+        """Seconds since the frame was captured (inf for none)."""
+        return self.t - self.frame_time
 
 
 class StateCache:
-    """A ring buffer of camera frames, and the audio window function."""
+    """A ring buffer of camera frames keyed by capture time on the host clock, and the audio window."""
 
     def __init__(self, audio_window: Callable[[float, int], AudioWindow] | None = None, depth: int = 32) -> None:
         self._lock = threading.Lock()
-        self._frames: deque[Sample] = deque(maxlen=depth)
+        self._frames: deque[tuple[float, Sample]] = deque(maxlen=depth)
+        self._clock = ClockMap()
         self._audio_window = audio_window
 
     def on_frame(self, sample: Sample) -> None:
         with self._lock:
-            self._frames.append(sample)
-
-    @staticmethod
-    def _newest(buffer: deque[Sample], t: float) -> Sample | None:
-        for sample in reversed(buffer):
-            if sample.host_time <= t:
-                return sample
-        return None
+            self._frames.append((self._clock.update(sample.host_time, sample.device_time), sample))
 
     def snapshot(self, t: float, audio_samples: int = 0) -> Snapshot:
-        """The newest frame at or before t, and `audio_samples` ending at t."""
+        """The newest frame captured at or before t, and `audio_samples` ending at t."""
         with self._lock:
-            frame = self._newest(self._frames, t)
+            newest = next(((c, f) for c, f in reversed(self._frames) if c <= t and f.host_time <= t), None)
         audio = self._audio_window(t, audio_samples) if self._audio_window and audio_samples else None
-        return Snapshot(t, frame, audio)
+        if newest is None:
+            return Snapshot(t, None, audio)
+        return Snapshot(t, newest[1], audio, newest[0])

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import logging
 import math
 import threading
@@ -138,6 +139,10 @@ class Daemon:
                 self.bridge.open()
                 await asyncio.get_running_loop().run_in_executor(None, wait_for_sensors, dev, self.cfg.sound.window)
                 self._warm_up()
+                # Start-up objects (model, twins, drivers) live as long as the process: keep them out of
+                # the collector's full passes, which would otherwise grow into a stall of the loop.
+                gc.collect()
+                gc.freeze()
                 self._set_mode("run")
                 sd_notify(f"READY=1\nSTATUS=controlling {self.robot} with DTXNET {self.checkpoint.type}")
                 tasks = [asyncio.create_task(self._control(dev), name="control")]
@@ -153,6 +158,7 @@ class Daemon:
                         raise t.exception()
                 await asyncio.gather(*tasks, return_exceptions=True)
         finally:
+            gc.unfreeze()  # a process that runs daemons one after another (eval, tests) frees them again
             sd_notify("STOPPING=1")
             self._set_mode("stopped")
             self.bridge.close()
@@ -193,8 +199,8 @@ class Daemon:
         reasons = []
         if snap.t - joints_time > c.stale_joints:
             reasons.append("servo data")
-        if snap.age(snap.frame) > c.stale_frame:
-            reasons.append(f"camera frame ({snap.age(snap.frame):.2f} s old)")
+        if snap.frame_age > c.stale_frame:
+            reasons.append(f"camera frame ({snap.frame_age:.2f} s old)")
         if snap.audio is None or snap.audio.age > c.stale_audio or snap.audio.missing:
             reasons.append("audio")
         return ", ".join(reasons) + " stale" if reasons else ""
@@ -206,6 +212,7 @@ class Daemon:
         pipeline = ImagePipeline(dev.background, cfg.image)
         motors = len(cfg.xm430.ids)
         u_next, mask, flow, frame_seq, loud = np.zeros(motors), None, None, -1, False
+        inputs_time = math.nan
         recorder = self._recorder(dev)
         next_tick = time.monotonic()
         k = 0
@@ -241,6 +248,8 @@ class Daemon:
                     self._set_mode("run")
                     u = self.safety.filter(u_next, reading.angle)
                 await dev.bus.awrite(u)
+                # In run mode the command just written was computed from the frame captured at inputs_time.
+                sensor_to_command = time.monotonic() - inputs_time if self.mode == "run" else math.nan
 
                 if snap.frame is not None and snap.frame.seq != frame_seq:
                     mask, flow = pipeline(snap.frame.value.image)
@@ -260,13 +269,16 @@ class Daemon:
                     joints = np.concatenate([reading.angle, reading.velocity, reading.torque])
                     image = np.concatenate([mask[None].astype(np.float32), flow])
                     result = await loop.run_in_executor(self._pool, self.controller.step, joints, image, horizon)
-                    u_next = result.u_send
+                    u_next, inputs_time = result.u_send, snap.frame_time
                 else:
                     self.controller.reset()
-                    u_next = np.zeros(motors)
-                compute = time.perf_counter() - started
-                slack = next_tick + period - time.monotonic()
-                self._publish(k, reading, u, o, v, horizon, result, compute, slack)
+                    u_next, inputs_time = np.zeros(motors), math.nan
+                timing = {
+                    "compute_ms": 1e3 * (time.perf_counter() - started),
+                    "slack_ms": 1e3 * (next_tick + period - time.monotonic()),
+                    "sensor_to_command_ms": None if math.isnan(sensor_to_command) else 1e3 * sensor_to_command,
+                }
+                self._publish(k, reading, u, o, v, horizon, result, timing)
                 if recorder is not None:
                     recorder.append(Step(t, reading.angle, reading.velocity, reading.torque, u, mask, flow, o, v))
                 k += 1
@@ -289,7 +301,7 @@ class Daemon:
         attrs = {"seed": self.seed, "sim": self.sim, "control_rate": self.cfg.collect.rate, "versions": versions()}
         return DatasetWriter(path, {**attrs, "calibration": self.calibration.as_dict()}, dev.background)
 
-    def _publish(self, k, reading, u, o, v, horizon, result, compute, slack) -> None:
+    def _publish(self, k, reading, u, o, v, horizon, result, timing: dict) -> None:
         now = time.time()
         self.bridge.publish(
             "state",
@@ -312,8 +324,7 @@ class Daemon:
             "measured": o,
             "command": u.tolist(),
             "loss": result.loss if result is not None else None,
-            "compute_ms": 1e3 * compute,
-            "slack_ms": 1e3 * slack,
+            **timing,
             "overruns": self.counters["overruns"],
             "mode": self.mode,
         }

@@ -59,6 +59,9 @@ def test_control_telemetry_arrives_at_15_hz_with_every_field(daemon, zcfg) -> No
     m = msgs[-1]
     assert m["v"] == 1 and len(m["target"]) == 8 and len(m["predicted"]) == 8 and len(m["command"]) == 2
     assert all(abs(u) <= 0.3 for u in m["command"]) and m["compute_ms"] > 0
+    # A command goes out one period after the snapshot of the frame it was computed from (u_opt(i=1)).
+    latency = [x["sensor_to_command_ms"] for x in msgs if x["mode"] == "run" and x["sensor_to_command_ms"]]
+    assert latency and 1e3 / 15 < np.median(latency) < 250
     ticks = [x["tick"] for x in msgs]
     assert ticks == sorted(ticks)
 
