@@ -58,6 +58,11 @@ def _daemon_run(cfg: Config, controller: str, targets: str, seconds: float, seed
     return records, frames
 
 
+def _rounded(series: dict) -> dict:
+    """Per-tick series at 4 decimals (o is good to about 1e-3), None kept."""
+    return {k: [None if v is None else round(v, 4) for v in values] for k, values in series.items()}
+
+
 def _nan_none(x: np.ndarray) -> list:
     """A list for JSON, None where x is NaN."""
     return [None if np.isnan(v) else float(v) for v in x]
@@ -122,7 +127,8 @@ def _plots(results: list[dict], out: Path) -> None:
         vals = [
             next((r["score"] for r in results if r["controller"] == n and r["targets"] == gen), np.nan) for n in names
         ]
-        ax.bar(np.arange(len(names)) + (k - 0.5) * width, vals, width, label=gen)
+        bars = ax.bar(np.arange(len(names)) + (k - 0.5) * width, vals, width, label=gen)
+        ax.bar_label(bars, fmt="%.3f", fontsize=7)
     ax.set_xticks(np.arange(len(names)), names)
     ax.set_ylabel("average L_o^control (lower is better)")
     ax.legend()
@@ -141,7 +147,8 @@ def _plots(results: list[dict], out: Path) -> None:
         ax.set_xlim(0, min(20.0, t[-1] if len(t) else 1))
         ax.set_xlabel("time (s)")
         ax.set_ylabel("task state o")
-        ax.set_title(f"type {r['controller']}, {r['targets']} targets")
+        name = "the oracle" if r["controller"] == "oracle" else f"type {r['controller']}"
+        ax.set_title(f"{name}, {r['targets']} targets")
         ax.legend()
         fig.tight_layout()
         fig.savefig(out / f"control-{r['controller']}-{r['targets']}.png", dpi=100)
@@ -181,7 +188,9 @@ def evaluate(
         results.append(r)
     (out / "results.md").write_text(_table(results))
     _plots(results, out)
-    public = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
+    public = [{k: v for k, v in r.items() if not k.startswith("_") and k != "series"} for r in results]
+    series = {f"{r['controller']}/{r['targets']}": _rounded(r["series"]) for r in results}
+    (out / "series.json").write_text(json.dumps(series, separators=(",", ":")) + "\n")
     doc = {
         "seed": seed,
         "minutes": minutes,

@@ -25,7 +25,8 @@ def test_a_tiny_eval_writes_its_table_json_and_plots(small_model: Path, tmp_path
         assert r["ticks"] > 60 and r["n_targets"] >= 4  # about 9 s at 15 Hz, a target every 2 s
         assert 0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 and r["score"] >= 0
         assert r["latency_ms_p99"] >= r["latency_ms_p50"] > 0
-        assert len(r["series"]["measured"]) == r["ticks"]
+        series = json.loads((out / "series.json").read_text())[f"{r['controller']}/constant"]
+        assert len(series["measured"]) == len(series["target"]) == r["ticks"]
     type0, dtxnet, oracle = doc["results"]
     assert len(dtxnet["model_sha256"]) == 64 and oracle["model_sha256"] is None
     # The oracle plans with the true world: it must do better than random torque.
