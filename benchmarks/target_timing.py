@@ -14,18 +14,19 @@ from dtxd.daemon import Daemon, running_in_thread
 from dtxd.metrics import match, onsets
 
 TARGETS, QUICK_TARGETS = 20, 3
+TYPES, QUICK_TYPES = ("1-", "2-", "3-", "1+", "2+", "3+"), ("3+",)
+NEAR = 4  # steps: an onset further from an asked tick is not its hit
 EVERY = 2.0  # s between asked hits, as the paper's Constant pattern
 ZENOH = ZenohConfig(listen=("tcp/127.0.0.1:7452",))
 
 
-def run(quick: bool = False) -> dict:
-    """The daemon on the twin (pattern off, shipped 3+); one `dtxd target --volume 1 --in 1` every 2 s."""
+def _one(model: str, n: int) -> dict:
+    """One checkpoint: n hits asked over Zenoh, 2 s apart, and where the measured onsets fell."""
     cfg = Config()
-    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern="off"), zenoh=ZENOH)
+    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, model=model, pattern="off"), zenoh=ZENOH)
     daemon = Daemon(cfg, sim=True, seed=0)
     records: list[dict] = []
     daemon.tick_listeners.append(records.append)
-    n = QUICK_TARGETS if quick else TARGETS
     with running_in_thread(daemon):
         for _ in range(n):
             request(ZENOH, "sim", "cmd/target", {"volume": 1.0, "in": 1.0})
@@ -35,13 +36,22 @@ def run(quick: bool = False) -> dict:
     target = np.array([0.0] + [r["target"][0] for r in running[:-1]])
     measured = np.array([r["measured"] for r in running])
     asked, hits = np.flatnonzero(target > 0), onsets(measured)
-    offsets = [int(hits[np.argmin(np.abs(hits - a))] - a) for a in asked if len(hits)]
+    near = [hits[np.abs(hits - a) <= NEAR] - a for a in asked]
+    offsets = [int(d[np.argmin(np.abs(d))]) for d in near if len(d)]
     return {
-        "model": cfg.daemon.model,
         "asked": len(asked),
         "hit_within_1_step": len(match(asked, hits, 1)) / len(asked),
         "hit_within_2_steps": len(match(asked, hits, 2)) / len(asked),
-        "nearest_onset_offset_steps": offsets,
+        "onset_offset_steps": offsets,  # nearest onset to each asked tick, where one is within 4 steps
         "unrequested_hits": len(hits) - len(match(asked, hits, 2)),
+    }
+
+
+def run(quick: bool = False) -> dict:
+    """Each shipped type drives the twin (pattern off); `dtxd target --volume 1 --in 1` every 2 s."""
+    types = QUICK_TYPES if quick else TYPES
+    n = QUICK_TARGETS if quick else TARGETS
+    return {
+        "per_type": {t: _one(f"models/dtxnet-{t}.pt", n) for t in types},
         "targets": {"hit_within_2_steps_min": 1.0},
     }
