@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dtxd.safety import Safety, SafetyConfig
-from dtxd.timeline import Constant, Random, Target, Timeline, make_pattern
+from dtxd.timeline import Constant, Random, Target, Timeline, make_pattern, next_horizon
 
 PERIOD = 1 / 15
 
@@ -34,6 +34,15 @@ def test_constant_targets_are_1_every_2_seconds() -> None:
     values = np.array([gen.next(k) for k in range(300)])
     assert np.flatnonzero(values).tolist() == list(range(0, 300, 30))
     assert set(values[values > 0]) == {1.0}
+
+
+def test_a_pattern_hit_is_decided_t_control_steps_ahead_and_comes_closer() -> None:
+    tl, gen = Timeline(), Constant(rate=15.0)
+    horizons = [next_horizon(tl, gen, k, 100.0 + k * PERIOD, PERIOD, 8) for k in range(30)]
+    # Step 30's hit is decided at tick 22, at the horizon's end, then moves one slot a tick.
+    assert not any(h.any() for h in horizons[:22])
+    for k in range(22, 30):
+        np.testing.assert_allclose(horizons[k], np.eye(8)[29 - k])
 
 
 def test_random_targets_are_10_percent_of_steps_uniform_on_0_2_and_seeded() -> None:
