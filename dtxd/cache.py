@@ -24,10 +24,13 @@ class ClockMap:
 
     Every sample arrives after it was taken, so host arrival - device time is the offset plus
     a transport delay >= 0; the smallest such value seen in the last `window` seconds is the
-    estimate. A device clock that jumps (a reset, a paused twin) is followed within `window`.
+    estimate. A short window follows a clock that jumps (a reset camera) or runs at another
+    rate: a real camera's clock differs by parts per million, but the twin's world clock falls
+    behind whenever the machine is too busy to keep real time, and then the estimate lags by
+    at most that rate difference times `window` (40 ms for a world 8 % slow).
     """
 
-    def __init__(self, window: float = 2.0) -> None:
+    def __init__(self, window: float = 0.5) -> None:
         self.window = window
         self._seen: deque[tuple[float, float]] = deque()  # (host arrival, host - device), increasing
 

@@ -21,13 +21,14 @@ def test_the_map_recovers_capture_times_to_within_the_smallest_delay() -> None:
     mapped = np.array([clock.update(h, d) for h, d in zip(host, device, strict=True)])
     truth = device + 1234.5
     assert np.all(mapped <= host)  # never captured after it arrived
-    settled = slice(60, None)  # after 2 s of frames
-    assert np.abs(mapped[settled] - truth[settled]).max() < 0.003  # 1 ms of it is the smallest delay possible
+    settled = slice(15, None)  # after a window of frames
+    error = np.abs(mapped[settled] - truth[settled])  # the smallest delay of the last window (>= 1 ms)
+    assert np.median(error) < 0.003 and error.max() < 0.010
     assert (host - truth).mean() > 0.009  # the arrival time alone would be 10 ms late on average
 
 
 def test_a_device_clock_that_jumps_is_followed_within_the_window() -> None:
-    clock = ClockMap(window=2.0)
+    clock = ClockMap()
     device, host = _arrivals(4.0, offset=100.0)
     for h, d in zip(host, device, strict=True):
         clock.update(h, d)
@@ -35,8 +36,9 @@ def test_a_device_clock_that_jumps_is_followed_within_the_window() -> None:
     device2, host2 = _arrivals(4.0, offset=104.0, seed=1)
     mapped = np.array([clock.update(h, d) for h, d in zip(host2, device2, strict=True)])
     assert np.all(mapped <= host2)
-    late = host2 - host2[0] > 2.1
-    assert np.abs(mapped[late] - (device2[late] + 104.0)).max() < 0.003  # 1 ms of it is the smallest delay possible
+    late = host2 - host2[0] > clock.window + 0.1
+    error = np.abs(mapped[late] - (device2[late] + 104.0))
+    assert np.median(error) < 0.003 and error.max() < 0.010
 
 
 def test_a_frame_delivered_late_is_as_old_as_its_capture() -> None:
@@ -53,3 +55,15 @@ def test_a_frame_delivered_late_is_as_old_as_its_capture() -> None:
     assert snap.frame.value == "late frame"
     assert 0.24 < snap.frame_age < 0.26  # judged by capture time, not by arrival
     assert StateCache().snapshot(1.0).frame_age == float("inf")
+
+
+def test_a_device_clock_that_runs_slow_is_followed() -> None:
+    # The twin's world clock under load: 8 % slower than the host's.
+    clock = ClockMap()
+    host_capture = np.arange(0.0, 10.0, 1 / 30)
+    device = 0.92 * host_capture + 7.0
+    delay = np.random.default_rng(2).uniform(0.001, 0.020, host_capture.size)
+    mapped = np.array([clock.update(h + d, x) for h, d, x in zip(host_capture, delay, device, strict=True)])
+    settled = host_capture > 1.0
+    error = mapped[settled] - host_capture[settled]
+    assert np.all(error < 0.02) and np.all(error > -0.08 * clock.window - 0.005)
