@@ -131,6 +131,7 @@ class Oracle:
         return ControlStep(best_u[1].copy(), best_u.copy(), best_o, best_loss, 0.0, batch, second)
 
     def _best(self, world: World, audio: np.ndarray, batch: np.ndarray, target: np.ndarray):
+        """The sequence of `batch` with the lowest cost (L_control + the ready term), its o and cost."""
         losses, outs = [], []
         for u in batch:
             o, angle = self.predict(world, audio, u)
