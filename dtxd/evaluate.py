@@ -176,6 +176,8 @@ def evaluate(
     """Every controller under every target generation; writes the table, JSON and plots."""
     out.mkdir(parents=True, exist_ok=True)
     oracle = oracle or OracleConfig(seed=seed)
+    if "oracle" in controllers:
+        oracle.check(cfg.control)  # before the other runs, not after them
     results, started = [], time.monotonic()
     runs = [(c, g) for g in targets for c in controllers]
     for i, (c, g) in enumerate(runs, 1):

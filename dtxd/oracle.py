@@ -41,8 +41,14 @@ class OracleConfig:
     seed: int = 0  # of the perturbations
 
     def __post_init__(self) -> None:
-        if self.samples < 8 or self.sigma <= 0:
-            raise ValueError(f"oracle needs samples >= 8 and sigma > 0, got {self}")
+        if self.samples < 1 or self.sigma <= 0:
+            raise ValueError(f"oracle needs samples >= 1 and sigma > 0, got {self}")
+
+    def check(self, control: ControlConfig) -> None:
+        """Raise ValueError unless both rounds have room beside the N1 fixed candidates."""
+        least = 2 * control.N1 + 2
+        if self.samples < least:
+            raise ValueError(f"oracle samples must be >= {least} with N1 = {control.N1}, got {self.samples}")
 
 
 class Oracle:
@@ -57,6 +63,7 @@ class Oracle:
         window: int,
         config: OracleConfig,
     ) -> None:
+        config.check(control)
         self.control, self.calibration, self.window, self.config = control, calibration, window, config
         # The rollouts pass each command through the same safety layer as the real ones.
         self._safety = Safety(safety)

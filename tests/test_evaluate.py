@@ -35,3 +35,10 @@ def test_a_tiny_eval_writes_its_table_json_and_plots(small_model: Path, tmp_path
     assert (out / "control-3+-constant.png").stat().st_size > 5_000
     assert (out / "frames-3+-constant.png").is_file() and (out / "control-oracle-constant.png").is_file()
     assert "| 3+ | constant |" in capsys.readouterr().out
+
+
+def test_too_few_oracle_samples_are_refused_before_anything_runs(tmp_path: Path, capsys) -> None:
+    args = ["eval", "--controllers", "type0,oracle", "--oracle-samples", "5", "--out", str(tmp_path / "eval")]
+    assert main(args) == 2
+    assert "oracle samples must be >= 12" in capsys.readouterr().err
+    assert not (tmp_path / "eval" / "results.json").exists()
