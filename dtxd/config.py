@@ -116,14 +116,23 @@ def _allowed(hint: object) -> tuple[type, ...]:
     return (hint,) if isinstance(hint, type) else ()
 
 
+def _items(where: str, hint: object, value: list) -> list[tuple[object, object]]:
+    """(hint, value) per item: tuple[X, ...] gives X to each, tuple[X, Y, Z] one hint per position."""
+    args = typing.get_args(hint)
+    if not args or (len(args) == 2 and args[1] is Ellipsis):
+        return [(args[0] if args else object, v) for v in value]
+    if len(value) != len(args):
+        raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}: {value!r}")
+    return list(zip(args, value, strict=True))
+
+
 def _check_value(where: str, hint: object, default: object, value: object) -> object:
     """The TOML value as the field's type, or a ConfigError naming `where`."""
     allowed = _allowed(hint)
     if tuple in allowed:
         if not isinstance(value, list):
             raise ConfigError(f"{where}: expected a list like {list(default)}, got {value!r}")
-        item_hint = (typing.get_args(hint) or (object,))[0]
-        return tuple(_check_value(f"{where}[{i}]", item_hint, None, v) for i, v in enumerate(value))
+        return tuple(_check_value(f"{where}[{i}]", h, None, v) for i, (h, v) in enumerate(_items(where, hint, value)))
     if isinstance(value, bool):
         ok = bool in allowed or object in allowed
     elif isinstance(value, int):

@@ -37,6 +37,8 @@ def test_values_override_the_defaults_and_lists_become_tuples(tmp_path: Path) ->
         ("[xm430]\nwatchdog = 500\n", "[xm430]: watchdog must be 1..127"),
         ("[control]\nN1 = 1\n", "[control]: bad control config"),
         ("[babble]\ntheta_min = 3\n", "babble.theta_min: expected a list"),
+        ("[babble]\ntheta_min = [0.1, 0.2, 0.3]\n", "babble.theta_min: expected 2 values, got 3"),
+        ("[image]\nfarneback = [0.5, 2.5, 9, 3, 5, 1.1]\n", "image.farneback[1]: expected int"),
         ("x = \n", "not valid TOML"),
     ],
 )
@@ -63,6 +65,21 @@ def test_calibration_is_stored_and_comments_survive(tmp_path: Path) -> None:
 
 def test_the_shipped_config_lists_the_defaults() -> None:
     assert load(SHIPPED) == Config()
+
+
+def test_the_shipped_config_keeps_each_type_and_drives_the_image_pipeline() -> None:
+    import numpy as np
+
+    from dtxd.perception.image import ImageConfig, flow
+
+    farneback = load(SHIPPED).image.farneback
+    # 2.0 == 2, so equality alone missed this: OpenCV refuses a float pyramid level count.
+    assert [type(v) for v in farneback] == [type(v) for v in ImageConfig().farneback]
+    mask = np.zeros((64, 64), np.uint8)
+    mask[20:40, 20:30] = 1
+    moved = np.roll(mask, 2, axis=1)
+    f = flow(mask, moved, load(SHIPPED).image)
+    assert f.shape == (2, 64, 64) and f[0].max() > 0
 
 
 def test_the_shipped_config_names_every_key() -> None:
