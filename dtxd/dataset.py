@@ -18,6 +18,7 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,35 +93,66 @@ class DatasetWriter:
         )
         self._pending: list[Step] = []
         self._raw: list[tuple[int, np.ndarray]] = []
-        self.n_steps = 0
+        # Writing a batch can take tens of ms (chunk files, compression): a thread of its own does
+        # it, in order, so a 15 Hz loop that appends never waits for the disk.
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dataset")
+        self._error: BaseException | None = None
+        self._queued = 0  # steps handed to the writer thread
+        self.n_steps = 0  # steps committed on disk
 
     def append(self, step: Step, raw_frame: np.ndarray | None = None) -> None:
-        """Queue one step (and optionally its raw camera frame); flushes every second."""
+        """Queue one step (and optionally its raw camera frame); every second's batch goes to disk."""
         if raw_frame is not None:
-            self._raw.append((self.n_steps + len(self._pending), raw_frame))
+            self._raw.append((self._queued + len(self._pending), raw_frame))
         self._pending.append(step)
         if len(self._pending) >= self.flush_every:
-            self.flush()
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        if self._error is not None:
+            raise DatasetError(f"{self.path}: writing failed: {self._error}") from self._error
+        if self._pending:
+            batch, raw = self._pending, self._raw
+            self._pending, self._raw = [], []
+            self._queued += len(batch)
+            self._pool.submit(self._write, batch, raw)
+
+    def _write(self, batch: list[Step], raw: list[tuple[int, np.ndarray]]) -> None:
+        """Write one batch to every array, then commit it by raising n_steps (writer thread)."""
+        if self._error is not None:
+            return
+        try:
+            for name in STEP_ARRAYS:
+                rows = np.stack([np.asarray(getattr(s, name)) for s in batch])
+                self._root[name].append(rows.astype(STEP_ARRAYS[name][1]))
+            if raw:
+                self._root["raw_frames"].append(np.stack([f for _, f in raw]))
+                self._root["raw_index"].append(np.array([i for i, _ in raw], dtype="int64"))
+            self.n_steps += len(batch)
+            self._root.attrs["n_steps"] = self.n_steps
+        except BaseException as exc:  # reported by the next append, flush or close
+            self._error = exc
+
+    def wait(self) -> None:
+        """Block until every whole batch handed over is on disk; a part-second stays queued."""
+        self._pool.submit(lambda: None).result()
+        if self._error is not None:
+            raise DatasetError(f"{self.path}: writing failed: {self._error}") from self._error
 
     def flush(self) -> None:
-        """Write the queued steps to every array, then commit them by raising n_steps."""
-        if not self._pending:
-            return
-        for name in STEP_ARRAYS:
-            rows = np.stack([np.asarray(getattr(s, name)) for s in self._pending])
-            self._root[name].append(rows.astype(STEP_ARRAYS[name][1]))
-        if self._raw:
-            self._root["raw_frames"].append(np.stack([f for _, f in self._raw]))
-            self._root["raw_index"].append(np.array([i for i, _ in self._raw], dtype="int64"))
-        self.n_steps += len(self._pending)
-        self._root.attrs["n_steps"] = self.n_steps
-        self._pending, self._raw = [], []
+        """Write everything queued and wait until it is on disk."""
+        self._hand_over()
+        self.wait()
 
     def set_attr(self, key: str, value: object) -> None:
+        self.flush()  # the attributes are written by one thread at a time
         self._root.attrs[key] = value
 
     def close(self) -> None:
-        self.flush()
+        try:
+            self.flush()
+        finally:
+            self._pool.shutdown(wait=True)
 
 
 @dataclass

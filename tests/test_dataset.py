@@ -32,6 +32,8 @@ def _write(path: Path, steps: int, flush: bool = True) -> DatasetWriter:
         writer.append(_step(i), raw_frame=np.full((480, 640, 3), i, np.uint8) if i % 10 == 0 else None)
     if flush:
         writer.close()
+    else:
+        writer.wait()  # what a kill would leave: the whole seconds on disk, the rest queued
     return writer
 
 

@@ -15,7 +15,7 @@ from dtxd.dataset import open_run
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.dtxnet.control import ControlConfig, DTXNetController
-from dtxd.dtxnet.data import split_windows
+from dtxd.dtxnet.data import _clean_starts, split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, evaluate, task_loss, train
 from dtxd.perception.image import ImageConfig
@@ -42,8 +42,18 @@ def test_the_split_is_by_time_and_no_window_crosses_it(windows) -> None:
     w, _, run = windows
     split = round(run.n_steps * CFG.train_fraction)
     assert w.train.max() + CFG.T_train < split <= w.val.min()
-    assert len(w.train) == split - CFG.T_train
+    # Every start whose window holds no skipped step (an overrun of the collection), and only those.
+    t, T = np.asarray(run.arrays["time"]), CFG.T_train
+    whole = [s for s in range(split - T) if np.all(np.diff(t[s : s + T + 1]) < 1.5 * np.median(np.diff(t)))]
+    assert w.train.tolist() == whole and len(whole) > 0.5 * (split - T)
     np.testing.assert_allclose(w.joints[:split].mean(0), 0.0, atol=1e-4)  # fitted on training rows only
+
+
+def test_a_window_never_spans_a_skipped_step() -> None:
+    time = np.arange(20) / 15.0
+    time[12:] += 1 / 15.0  # the step after 11 came two periods late
+    clean = _clean_starts(time, 4)
+    assert clean.tolist() == [True] * 8 + [False] * 4 + [True] * 4  # starts 8..11 reach across 11 -> 12
 
 
 def test_a_trained_3plus_beats_predicting_silence(windows, trained) -> None:

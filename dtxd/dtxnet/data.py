@@ -72,10 +72,19 @@ class Windows:
         }
 
 
+def _clean_starts(time: np.ndarray, horizon: int, tolerance: float = 1.5) -> np.ndarray:
+    """For each start step, whether its horizon + 1 steps follow each other by one period."""
+    dt = np.diff(time)
+    gap = dt > tolerance * np.median(dt)
+    gaps_before = np.concatenate([[0], np.cumsum(gap)])  # gaps among the transitions before step i
+    return gaps_before[horizon:] - gaps_before[:-horizon] == 0  # (n - horizon,)
+
+
 def split_windows(runs: list[Run], horizon: int, calibration: SoundCalibration, train_fraction: float) -> Windows:
     """Concatenate runs; per run, the first `train_fraction` by time trains, the rest validates.
 
-    No window crosses the split or the boundary between two runs.
+    No window crosses the split, the boundary between two runs, or a gap in time: a step the
+    collection skipped after an overrun would teach the model that two periods are one.
     """
     joints, masks, flows, u, o, train, val, train_rows = [], [], [], [], [], [], [], []
     offset = 0
@@ -90,8 +99,13 @@ def split_windows(runs: list[Run], horizon: int, calibration: SoundCalibration, 
         flows.append(a["flow"])
         u.append(a["command"].astype(np.float32))
         o.append(calibration.task_state(a["v"]).astype(np.float32))
-        train.append(offset + np.arange(0, split - horizon))
-        val.append(offset + np.arange(split, n - horizon))
+        clean = _clean_starts(np.asarray(a["time"]), horizon)
+        train.append(offset + np.flatnonzero(clean[: split - horizon]))
+        val.append(offset + split + np.flatnonzero(clean[split : n - horizon]))
+        if not (len(train[-1]) and len(val[-1])):
+            raise ValueError(
+                f"{run.path}: gaps in time leave no whole window of {horizon} steps on a side of the split"
+            )
         train_rows.append(offset + np.arange(split))
         offset += n
     all_joints = np.concatenate(joints)
