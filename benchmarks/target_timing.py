@@ -11,10 +11,12 @@ from dtxd.bridge import ZenohConfig
 from dtxd.client import request
 from dtxd.config import Config
 from dtxd.daemon import Daemon, running_in_thread
+from dtxd.dtxnet.model import TYPES
+from dtxd.evaluate import tick_series
 from dtxd.metrics import match, onsets
 
 TARGETS, QUICK_TARGETS = 20, 3
-TYPES, QUICK_TYPES = ("1-", "2-", "3-", "1+", "2+", "3+"), ("3+",)
+QUICK_TYPES = ("3+",)
 NEAR = 4  # steps: an onset further from an asked tick is not its hit
 EVERY = 2.0  # s between asked hits, as the paper's Constant pattern
 ZENOH = ZenohConfig(listen=("tcp/127.0.0.1:7452",))
@@ -31,11 +33,8 @@ def _one(model: str, n: int) -> dict:
         for _ in range(n):
             request(ZENOH, "sim", "cmd/target", {"volume": 1.0, "in": 1.0})
             time.sleep(EVERY)
-    running = [r for r in records if r["mode"] == "run"]
-    # The target of tick k is the first of the horizon published at tick k - 1 (as in dtxd eval).
-    target = np.array([0.0] + [r["target"][0] for r in running[:-1]])
-    measured = np.array([r["measured"] for r in running])
-    asked, hits = np.flatnonzero(target > 0), onsets(measured)
+    series = tick_series([r for r in records if r["mode"] == "run"])
+    asked, hits = np.flatnonzero(series["target"] > 0), onsets(series["measured"])
     near = [hits[np.abs(hits - a) <= NEAR] - a for a in asked]
     offsets = [int(d[np.argmin(np.abs(d))]) for d in near if len(d)]
     return {

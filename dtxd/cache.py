@@ -76,7 +76,8 @@ class StateCache:
     def snapshot(self, t: float, audio_samples: int = 0) -> Snapshot:
         """The newest frame captured at or before t, and `audio_samples` ending at t."""
         with self._lock:
-            newest = next(((c, f) for c, f in reversed(self._frames) if c <= t and f.host_time <= t), None)
+            # Arrived by t (its capture time is earlier still).
+            newest = next(((c, f) for c, f in reversed(self._frames) if f.host_time <= t), None)
         audio = self._audio_window(t, audio_samples) if self._audio_window and audio_samples else None
         if newest is None:
             return Snapshot(t, None, audio)

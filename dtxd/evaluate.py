@@ -20,12 +20,12 @@ import numpy as np
 from dtxd.config import Config
 from dtxd.daemon import Daemon, running_in_thread
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
+from dtxd.dtxnet.model import TYPES
 from dtxd.metrics import score
 from dtxd.oracle import OracleConfig, run_oracle
 from dtxd.random_control import RandomController
 from dtxd.versions import versions
 
-TYPES = ("1-", "2-", "3-", "1+", "2+", "3+")
 CONTROLLERS = ("type0", *TYPES, "oracle")
 TARGETS = ("constant", "random")
 STRIP_FOR = (("1-", "constant"), ("3+", "constant"), ("oracle", "constant"))  # time plots; frames where filmed
@@ -58,14 +58,23 @@ def _daemon_run(cfg: Config, controller: str, targets: str, seconds: float, seed
     return records, frames
 
 
-def _rounded(series: dict) -> dict:
-    """Per-tick series at 4 decimals (o is good to about 1e-3), None kept."""
-    return {k: [None if v is None else round(v, 4) for v in values] for k, values in series.items()}
+def tick_series(running: list[dict]) -> dict[str, np.ndarray]:
+    """Target, measured and predicted o per tick from the control records of a run.
+
+    The target of tick k was the first of the horizon published at tick k - 1, and so was the
+    prediction for it.
+    """
+    first = [r["predicted"][0] if r["predicted"] else np.nan for r in running[:-1]]
+    return {
+        "target": np.array([0.0] + [r["target"][0] for r in running[:-1]]),
+        "measured": np.array([r["measured"] for r in running], dtype=float),
+        "predicted": np.array([np.nan, *first], dtype=float),
+    }
 
 
-def _nan_none(x: np.ndarray) -> list:
-    """A list for JSON, None where x is NaN."""
-    return [None if np.isnan(v) else float(v) for v in x]
+def _for_json(series: dict[str, np.ndarray]) -> dict[str, list]:
+    """Per-tick series at 4 decimals (o is good to about 1e-3), None for NaN."""
+    return {k: [None if np.isnan(v) else round(float(v), 4) for v in x] for k, x in series.items()}
 
 
 def run_one(
@@ -80,12 +89,9 @@ def run_one(
     else:
         records, frames = _daemon_run(cfg, controller, targets, seconds, seed, model)
     running = [r for r in records if r["mode"] == "run"]
-    # The target of tick k was the first of the horizon published at tick k - 1.
-    target = np.array([0.0] + [r["target"][0] for r in running[:-1]])
-    measured = np.array([r["measured"] for r in running])
-    predicted = np.array([np.nan] + [r["predicted"][0] if r["predicted"] else np.nan for r in running[:-1]])
+    series = tick_series(running)
     compute = np.array([r["compute_ms"] for r in running])
-    s = score(target, measured, cfg.collect.rate, cfg.control.alpha)
+    s = score(series["target"], series["measured"], cfg.collect.rate, cfg.control.alpha)
     return {
         "controller": controller,
         "targets": targets,
@@ -96,7 +102,7 @@ def run_one(
         "latency_ms_p50": float(np.median(compute)),
         "latency_ms_p99": float(np.percentile(compute, 99)),
         **s.as_dict(),
-        "series": {"target": target.tolist(), "measured": measured.tolist(), "predicted": _nan_none(predicted)},
+        "series": series,
         "_frames": frames,
     }
 
@@ -138,7 +144,7 @@ def _plots(results: list[dict], out: Path) -> None:
     for r in results:
         if (r["controller"], r["targets"]) not in STRIP_FOR:
             continue
-        series = {k: np.asarray(v, float) for k, v in r["series"].items()}
+        series = r["series"]
         t = np.arange(len(series["target"])) / 15.0
         fig, ax = plt.subplots(figsize=(11, 3.5))
         ax.plot(t, series["target"], "k", drawstyle="steps-mid", label="target")
@@ -191,7 +197,7 @@ def evaluate(
     (out / "results.md").write_text(_table(results))
     _plots(results, out)
     public = [{k: v for k, v in r.items() if not k.startswith("_") and k != "series"} for r in results]
-    series = {f"{r['controller']}/{r['targets']}": _rounded(r["series"]) for r in results}
+    series = {f"{r['controller']}/{r['targets']}": _for_json(r["series"]) for r in results}
     (out / "series.json").write_text(json.dumps(series, separators=(",", ":")) + "\n")
     doc = {
         "seed": seed,
