@@ -1,8 +1,10 @@
 """Dynamixel XM430-W210-R servos on one Protocol 2.0 bus, through dynamixel-sdk, in SI units.
 
 The driver owns the bus from one thread (dynamixel-sdk busy-waits and its port lock is a plain
-flag). Each control cycle is one SYNC_READ of Realtime Tick .. Present Position for all servos
-and one GroupSyncWrite of Goal Current. Addresses and units come from the ROBOTIS e-manual
+flag) and the port against other processes (an exclusive flock, as pyserial's `exclusive=True`
+takes it). Each control cycle is one SYNC_READ of Torque Enable .. Present Position for all
+servos and one GroupSyncWrite of Goal Current. Torque is only ever turned off on servos that
+this driver turned on. Addresses and units come from the ROBOTIS e-manual
 (../shared/reference/dynamixel-xm430.md); they are written here and not shared with the servo
 twin, so that each checks the other.
 """
@@ -11,8 +13,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import math
+import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -28,12 +32,22 @@ log = logging.getLogger(__name__)
 R = TypeVar("R")
 
 MODEL_XM430_W210 = 1030
+# N m: the most any configuration may command. A third of the XM430-W210's 3.0 N m stall torque
+# (12 V): this arm's 4 mm links and the drum need 0.3 N m (the paper's u_max), and a servo held
+# near stall overheats and trips its overload shutdown.
+TORQUE_CEILING = 1.0
 ADDR_RETURN_DELAY, ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE = 9, 11, 64
 ADDR_HARDWARE_ERROR, ADDR_BUS_WATCHDOG, ADDR_GOAL_CURRENT = 70, 98, 102
-# One read covers Bus Watchdog (98) .. Present Position (132..135): the watchdog byte shows an
-# expiry in the same transaction that reads the state.
-ADDR_STATE, STATE_LEN = 98, 38
-OFFSET_WATCHDOG, OFFSET_TICK, OFFSET_CURRENT, OFFSET_VELOCITY, OFFSET_POSITION = 0, 22, 28, 30, 34
+ADDR_REALTIME_TICK, ADDR_PRESENT_CURRENT, ADDR_PRESENT_VELOCITY, ADDR_PRESENT_POSITION = 120, 126, 128, 132
+# One read covers Torque Enable (64) .. Present Position (132..135): a servo whose torque was
+# turned off (by another master, or a power loss that rebooted it) and a watchdog expiry show in
+# the same transaction that reads the state. 72 bytes: at 1 Mbit/s 0.34 ms more per servo than
+# the 38 bytes from the Bus Watchdog on.
+ADDR_STATE = ADDR_TORQUE_ENABLE
+STATE_LEN = ADDR_PRESENT_POSITION + 4 - ADDR_STATE
+OFFSET_TORQUE, OFFSET_WATCHDOG = ADDR_TORQUE_ENABLE - ADDR_STATE, ADDR_BUS_WATCHDOG - ADDR_STATE
+OFFSET_TICK, OFFSET_CURRENT = ADDR_REALTIME_TICK - ADDR_STATE, ADDR_PRESENT_CURRENT - ADDR_STATE
+OFFSET_VELOCITY, OFFSET_POSITION = ADDR_PRESENT_VELOCITY - ADDR_STATE, ADDR_PRESENT_POSITION - ADDR_STATE
 WATCHDOG_EXPIRED = 0xFF
 MODE_CURRENT = 0
 ALERT_BIT = 0x80
@@ -77,8 +91,10 @@ class XM430Config:
             raise ValueError(f"watchdog must be 1..127 (x 20 ms), got {self.watchdog}")
         if not 0 <= self.return_delay_time <= 254:
             raise ValueError(f"return_delay_time must be 0..254 (x 2 us), got {self.return_delay_time}")
-        if self.torque_limit <= 0 or self.retries < 0:
-            raise ValueError("torque_limit must be > 0 and retries >= 0")
+        if not 0 < self.torque_limit <= TORQUE_CEILING:  # also refuses nan
+            raise ValueError(f"torque_limit must be in (0, {TORQUE_CEILING}] N m, got {self.torque_limit}")
+        if self.retries < 0:
+            raise ValueError("retries must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -97,6 +113,49 @@ def hardware_error_meaning(status: int) -> str:
     return ", ".join(names) or f"unknown bits 0x{status:02x}"
 
 
+DEFAULT_BAUDRATE = 1_000_000
+
+
+class ExclusivePortHandler(PortHandler):
+    """dynamixel-sdk's PortHandler with the port locked against other openers.
+
+    The lock is pyserial's `exclusive=True`: flock(LOCK_EX | LOCK_NB) on the device, advisory,
+    so it holds between processes that open the port through pyserial this way (every dtxd
+    driver and scan). A baud rate change reconfigures the open port instead of closing and
+    reopening it, so the lock is never let go between the two.
+    """
+
+    def setupPort(self, cflag_baud: int) -> bool:
+        if self.is_open:
+            self.ser.baudrate = self.baudrate
+        else:
+            self.ser = serial.Serial(
+                port=self.port_name, baudrate=self.baudrate, bytesize=serial.EIGHTBITS, timeout=0, exclusive=True
+            )
+            self.is_open = True
+        self.ser.reset_input_buffer()
+        self.tx_time_per_byte = (1000.0 / self.baudrate) * 10.0
+        return True
+
+
+def open_port(name: str, baudrate: int) -> ExclusivePortHandler:
+    """Open and lock a servo port; DeviceNotFound (PortInUse when locked) names it and the reason."""
+    port = ExclusivePortHandler(name)
+    try:
+        opened = port.setBaudRate(baudrate)
+    except (serial.SerialException, OSError) as exc:
+        code = exc.errno
+        if code in (errno.EAGAIN, errno.EWOULDBLOCK):
+            raise PortInUse(
+                f"servo port {name} is in use by another process (it holds the port's lock); stop that one first"
+            ) from exc
+        reason = os.strerror(code) if isinstance(code, int) else str(exc)
+        raise DeviceNotFound(f"cannot open servo port {name}: {reason}") from exc
+    if not opened:
+        raise DeviceNotFound(f"cannot open servo port {name}: unsupported baud rate {baudrate} bit/s")
+    return port
+
+
 class XM430Driver(Driver):
     """The servo bus as a driver: lifecycle, one cycle of read and write, reboot."""
 
@@ -107,11 +166,13 @@ class XM430Driver(Driver):
         self._ph = PacketHandler(2.0)
         self._bus: ThreadPoolExecutor | None = None
         self._writer: GroupSyncWrite | None = None
+        self._armed: set[int] = set()  # servos this driver turned torque on for (and not off since)
         self._tick_base = 0.0  # s added to unwrap the 32.768 s Realtime Tick
         self._last_tick: int | None = None
         self.retried = 0  # transactions that needed a retry
         self.comm_errors = 0  # transactions that failed after all retries
         self.watchdog_expiries = 0  # reads that found the servos stopped by their watchdog
+        self.torque_losses = 0  # reads that found an armed servo with Torque Enable 0
 
     # -- threading -------------------------------------------------------------------------
     def _on_bus(self, fn: Callable[[], R]) -> R:
@@ -132,17 +193,15 @@ class XM430Driver(Driver):
 
     def _open_and_ping(self) -> None:
         cfg = self.config
-        port = PortHandler(cfg.port)
-        try:
-            opened = port.openPort() and port.setBaudRate(cfg.baudrate)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceNotFound(f"cannot open servo port {cfg.port}: {exc}") from exc
-        if not opened:
-            raise DeviceNotFound(f"cannot open servo port {cfg.port} at {cfg.baudrate} bit/s")
-        self._port = port
+        self._port = port = open_port(cfg.port, cfg.baudrate)
         missing, wrong = [], []
         for dxl_id in cfg.ids:
-            model, result, _ = self._ph.ping(port, dxl_id)
+            for attempt in range(cfg.retries + 1):  # one lost reply is not a missing servo
+                model, result, _ = self._ph.ping(port, dxl_id)
+                if result == COMM_SUCCESS or attempt == cfg.retries:
+                    break
+                self.retried += 1
+                port.clearPort()
             if result != COMM_SUCCESS:
                 missing.append(dxl_id)
             elif model != MODEL_XM430_W210:
@@ -170,6 +229,8 @@ class XM430Driver(Driver):
             self._write(dxl_id, ADDR_GOAL_CURRENT, 2, 0)  # a mode change sets it to Current Limit
             self._write(dxl_id, ADDR_BUS_WATCHDOG, 1, cfg.watchdog)
         for dxl_id in cfg.ids:
+            # Armed before the write: a write whose reply was lost may still have turned it on.
+            self._armed.add(dxl_id)
             self._write(dxl_id, ADDR_TORQUE_ENABLE, 1, 1)
         self._writer = GroupSyncWrite(self._port, self._ph, ADDR_GOAL_CURRENT, 2)
 
@@ -177,27 +238,34 @@ class XM430Driver(Driver):
         self._on_bus(self._torque_off)
 
     def _torque_off(self) -> None:
-        """Zero current and torque off on every servo, as far as each one answers."""
+        """Zero current and torque off on every servo this driver armed, as far as each one answers.
+
+        Servos it did not arm are left alone: they may be another process's (a second opener
+        that failed to configure must not stop the arm that the first one drives).
+        """
+        armed = [i for i in self.config.ids if i in self._armed]
         failures = []
-        for dxl_id in self.config.ids:
+        for dxl_id in armed:
             try:
                 self._write(dxl_id, ADDR_TORQUE_ENABLE, 1, 0)
             except DriverError as exc:
                 failures.append(str(exc))
                 continue
+            self._armed.discard(dxl_id)
             # After a watchdog expiry the servo refuses goal writes (data range), and with
             # torque off the goal no longer matters: zero it where the servo lets us.
             with contextlib.suppress(DriverError):
                 self._write(dxl_id, ADDR_GOAL_CURRENT, 2, 0)
         if failures:
             raise CommError("; ".join(failures))
-        log.info("%s: torque off on servos %s", self.name, list(self.config.ids))
+        if armed:
+            log.info("%s: torque off on servos %s", self.name, armed)
 
     def _on_close(self) -> None:
         if self._bus is None:
             return
         try:
-            if self._port is not None:
+            if self._port is not None and self._armed:
                 self._on_bus(self._torque_off)
         finally:
             self._on_bus(self._close_port)
@@ -234,6 +302,16 @@ class XM430Driver(Driver):
         self._require_active()
         raw = self._cycle_step(lambda: self._transact("sync read", self._sync_read_once))
         cfg = self.config
+        off = [i for i, r in zip(cfg.ids, raw, strict=True) if i in self._armed and r[OFFSET_TORQUE] == 0]
+        if off:
+            self.torque_losses += 1
+            reason = (
+                f"{_servos(off)} on {cfg.port}: Torque Enable reads 0 though this driver turned it on"
+                " (another master wrote it, or the servo lost power and rebooted); the arm is not"
+                " driven until the bus is configured and activated again"
+            )
+            self.fail(reason)
+            raise TorqueDisabled(reason)
         expired = [i for i, r in zip(cfg.ids, raw, strict=True) if r[OFFSET_WATCHDOG] == WATCHDOG_EXPIRED]
         if expired:
             self.watchdog_expiries += 1
@@ -395,8 +473,13 @@ class XM430Driver(Driver):
                 self._fail_comm(result, [dxl_id])
 
         self._on_bus(lambda: self._transact(f"reboot of servo {dxl_id}", once))
+        self._armed.discard(dxl_id)  # it comes back with torque off
         self._state = State.INACTIVE
         self._error = None
+
+
+def _servos(ids: list[int]) -> str:
+    return f"servo {ids[0]}" if len(ids) == 1 else f"servos {', '.join(map(str, ids))}"
 
 
 def _field(replies: list[bytes], offset: int, size: int, signed: bool = True) -> np.ndarray:
@@ -423,21 +506,29 @@ def list_serial_ports() -> list[str]:
     return sorted(p.device for p in list_ports.comports())
 
 
-def scan(ports: list[str], baudrates: tuple[int, ...] = SCAN_BAUDRATES) -> list[ScanResult]:
-    """Broadcast-ping every port at every baud rate; ports that cannot be opened are skipped."""
+def scan(
+    ports: list[str], baudrates: tuple[int, ...] = SCAN_BAUDRATES, *, skip_unopenable: bool = False
+) -> list[ScanResult]:
+    """Broadcast-ping every port at every baud rate.
+
+    A port that cannot be opened (absent, not permitted, in use) raises DeviceNotFound naming
+    it and the OS reason; with `skip_unopenable` (ports the OS listed rather than ones the user
+    named) it is skipped with a warning instead.
+    """
     ph = PacketHandler(2.0)
     results = []
     for name in ports:
-        port = PortHandler(name)
         try:
-            if not port.openPort():
-                continue
-        except (serial.SerialException, OSError):
-            log.warning("cannot open %s", name)
+            port = open_port(name, baudrates[0] if baudrates else DEFAULT_BAUDRATE)
+        except DeviceNotFound as exc:
+            if not skip_unopenable:
+                raise
+            log.warning("%s", exc)
             continue
         try:
             for baud in baudrates:
-                port.setBaudRate(baud)
+                if not port.setBaudRate(baud):
+                    raise DeviceNotFound(f"servo port {name}: unsupported baud rate {baud} bit/s")
                 found, result = ph.broadcastPing(port)
                 if result == COMM_SUCCESS and found:
                     results.append(ScanResult(name, baud, {i: info[0] for i, info in found.items()}))
@@ -446,8 +537,16 @@ def scan(ports: list[str], baudrates: tuple[int, ...] = SCAN_BAUDRATES) -> list[
     return results
 
 
+class PortInUse(DeviceNotFound):
+    """Another process holds the servo port (its exclusive lock)."""
+
+
 class WatchdogExpired(DriverError):
     """The servos stopped themselves: no packet reached them within the Bus Watchdog time."""
+
+
+class TorqueDisabled(HardwareFault):
+    """A servo that this driver armed reads Torque Enable 0: it no longer drives its joint."""
 
 
 class _Retry(Exception):

@@ -1,13 +1,14 @@
 """The Zenoh bridge: telemetry out, drum targets and commands in, on dtxd/<robot>/...
 
-Keys (payloads are JSON with "v": 1, documented in the README):
+Keys (payloads are strict JSON with "v": 1, documented in the README):
     state, control, event/hit, error       published
     status                                 queryable
     cmd/target, cmd/pattern, cmd/estop     subscriber (put) and queryable (get, with a reply)
     alive                                  liveliness token
 
 Zenoh calls its callbacks on its own threads; they only hand the sample or query to the
-asyncio loop, which validates, acts and replies. A bad command never raises out of here.
+asyncio loop, which validates, acts and replies. A bad command never raises out of here, and
+a flood of them is logged as one line per key and second, with a count of the rest.
 """
 
 from __future__ import annotations
@@ -15,9 +16,12 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -26,6 +30,27 @@ from dtxd.commands import SCHEMA, CommandError
 log = logging.getLogger(__name__)
 COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop")
 TELEMETRY = ("state", "control", "event/hit", "error")
+LOG_EVERY = 1.0  # s: at most one log line per key and kind of trouble in this long
+# Config keys that name files, which Zenoh reads at open (and panics or fails on, without the path).
+FILE_KEYS = {
+    "transport/auth/usrpwd/dictionary_file": "user file",
+    "transport/auth/pubkey/public_key_file": "public key file",
+    "transport/auth/pubkey/private_key_file": "private key file",
+    "transport/auth/pubkey/known_keys_file": "known keys file",
+    "transport/link/tls/root_ca_certificate": "TLS root CA certificate",
+    "transport/link/tls/listen_private_key": "TLS listen private key",
+    "transport/link/tls/listen_certificate": "TLS listen certificate",
+    "transport/link/tls/connect_private_key": "TLS connect private key",
+    "transport/link/tls/connect_certificate": "TLS connect certificate",
+}
+
+
+class BridgeError(RuntimeError):
+    """The Zenoh session cannot be set up (an endpoint in use, a bad config); the message is one line."""
+
+
+class ZenohConfigError(BridgeError, ValueError):
+    """A Zenoh config file, or a file it names, that is missing, unreadable or malformed."""
 
 
 @dataclass(frozen=True)
@@ -43,25 +68,124 @@ class ZenohConfig:
             raise ValueError(f"zenoh mode must be peer, client or router, got {self.mode!r}")
 
 
+def _one_line(exc: BaseException) -> str:
+    """A Zenoh error in one line: without the Rust source locations, a JSON5 error as line and column."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+    if m := re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text):
+        return f"line {m[2]}, column {m[3]}: {m[1]}"
+    if (m := re.search(r"-->\s*(\d+):(\d+)", text)) and (msg := re.search(r"=\s*(.+)", text)):
+        return f"line {m[1]}, column {m[2]}: {msg[1].strip()}"
+    return " ".join(text.split()) or type(exc).__name__
+
+
+def _load(path: str) -> zenoh.Config:
+    if not Path(path).is_file():
+        raise ZenohConfigError(f"zenoh config file {path} does not exist")
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"zenoh config file {path} is not valid: {_one_line(exc)}") from None
+
+
+def _check_files(conf: zenoh.Config, source: str) -> None:
+    """Every file the config names can be read; else one line naming it (Zenoh's own error does not)."""
+    for key, what in FILE_KEYS.items():
+        try:
+            path = json.loads(conf.get_json(key))  # the value as JSON text
+        except (zenoh.ZError, ValueError, TypeError):
+            continue
+        if not isinstance(path, str) or not path:
+            continue
+        try:
+            Path(path).open("rb").close()
+        except OSError as exc:
+            raise ZenohConfigError(f"zenoh {what} {path} ({key} in {source}): {exc.strerror}") from None
+
+
 def session_config(cfg: ZenohConfig, client: bool = False) -> zenoh.Config:
-    """A zenoh.Config: the file (if any), then our keys. `client` makes the CLI's side of it."""
-    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
-    if client:
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect or cfg.listen)))
-    else:
-        conf.insert_json5("mode", json.dumps(cfg.mode))
-        conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-        if cfg.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-    conf.insert_json5("scouting/gossip/enabled", "false")
+    """A zenoh.Config: the file (if any), then our keys. `client` makes the CLI's side of it.
+
+    A config file that is missing or malformed, or that names a file (users, keys, certificates)
+    that cannot be read, raises ZenohConfigError with one line naming the file.
+    """
+    conf = _load(cfg.config_file) if cfg.config_file else zenoh.Config()
+    source = cfg.config_file or "the [zenoh] config"
+    try:
+        if client:
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect or cfg.listen)))
+        else:
+            conf.insert_json5("mode", json.dumps(cfg.mode))
+            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+            if cfg.connect:
+                conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+        conf.insert_json5("scouting/gossip/enabled", "false")
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"zenoh config {source}: {_one_line(exc)}") from None
+    _check_files(conf, source)
     return conf
 
 
+def _finite(doc):
+    """The document with every non-finite float (NaN, +-inf) replaced by None."""
+    if isinstance(doc, float):
+        return doc if math.isfinite(doc) else None
+    if isinstance(doc, dict):
+        return {k: _finite(v) for k, v in doc.items()}
+    if isinstance(doc, list | tuple):
+        return [_finite(v) for v in doc]
+    return doc
+
+
 def dumps(doc: dict) -> str:
-    """A payload: the document with the schema version first."""
-    return json.dumps({"v": SCHEMA, **doc}, separators=(",", ":"))
+    """A payload: strict JSON (RFC 8259), the schema version "v" first.
+
+    "v" is the schema version and nothing else: a document with a "v" key of its own is refused
+    (ValueError), so no field can hide the version. Strict JSON has no NaN or infinity, so every
+    non-finite float, at any depth, is sent as null (no value); any JSON parser reads every payload.
+    """
+    if "v" in doc:
+        raise ValueError(f'a payload may not carry a "v" of its own ({doc["v"]!r}): "v" is the schema version')
+    body = {"v": SCHEMA, **doc}
+    try:
+        return json.dumps(body, separators=(",", ":"), allow_nan=False)
+    except ValueError:  # a non-finite float somewhere: the slow path, only then
+        return json.dumps(_finite(body), separators=(",", ":"), allow_nan=False)
+
+
+class _Throttle:
+    """At most one log line per key and `every` s: the caller logs the first; the rest are counted
+    and summed up in one line when that time is over ("dropped 4,999 more bad puts on ...")."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, summary: str, every: float = LOG_EVERY) -> None:
+        self._loop, self._summary, self._every = loop, summary, every
+        self._last: dict[str, float] = {}  # key -> when its last line was logged
+        self._held: dict[str, list] = {}  # key -> [count, the last message, since, timer]
+
+    def allow(self, key: str, message: str) -> bool:
+        """True: log this one now. False: it was counted, for the summary line."""
+        now = time.monotonic()
+        held = self._held.get(key)
+        if held is None and now - self._last.get(key, -math.inf) >= self._every:
+            self._last[key] = now
+            return True
+        if held is None:
+            timer = self._loop.call_later(self._last[key] + self._every - now, self.flush, key)
+            held = self._held[key] = [0, "", self._last[key], timer]
+        held[0] += 1
+        held[1] = message if len(message) <= 200 else message[:200] + "..."
+        return False
+
+    def flush(self, key: str | None = None) -> None:
+        """Log the summary of `key` (or of every key) now."""
+        for k in [key] if key is not None else list(self._held):
+            if k not in self._held:
+                continue
+            count, message, since, timer = self._held.pop(k)
+            timer.cancel()
+            now = self._last[k] = time.monotonic()
+            log.warning(self._summary.format(n=count, key=k, s=now - since, last=message))
 
 
 class Bridge:
@@ -82,22 +206,44 @@ class Bridge:
         self._decls: list[object] = []
         self.rejected = 0  # bad commands, by put or get
         self.accepted = 0
+        in_the_last = "in the last {s:.1f} s (the last: {last})"
+        self._bad_puts = _Throttle(loop, "dropped {n:,} more bad puts on {key} " + in_the_last)
+        self._failures = _Throttle(loop, "{n:,} more commands on {key} failed " + in_the_last)
+        self._zenoh_errors = _Throttle(loop, "{n:,} more Zenoh calls for {key} failed " + in_the_last)
+        self._traced: set[tuple[str, str]] = set()  # (key, exception type): its traceback is logged once
 
     def open(self) -> None:
-        s = self._session = zenoh.open(session_config(self._cfg))
-        for name in TELEMETRY:
-            key = f"{self.prefix}/{name}"
-            self._pubs[name] = s.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
-        for name in COMMANDS:
-            key = f"{self.prefix}/{name}"
-            self._decls.append(s.declare_subscriber(key, self._from_zenoh(name, query=False)))
-            self._decls.append(s.declare_queryable(key, self._from_zenoh(name, query=True), complete=True))
-        status = self._from_zenoh("status", query=True)
-        self._decls.append(s.declare_queryable(f"{self.prefix}/status", status, complete=True))
-        self._decls.append(s.liveliness().declare_token(f"{self.prefix}/alive"))
+        """Open the session and declare every key; BridgeError (one line) if that cannot be done."""
+        try:
+            s = self._session = zenoh.open(session_config(self._cfg))
+            for name in TELEMETRY:
+                key = f"{self.prefix}/{name}"
+                self._pubs[name] = s.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
+            for name in COMMANDS:
+                key = f"{self.prefix}/{name}"
+                self._decls.append(s.declare_subscriber(key, self._from_zenoh(name, query=False)))
+                self._decls.append(s.declare_queryable(key, self._from_zenoh(name, query=True), complete=True))
+            status = self._from_zenoh("status", query=True)
+            self._decls.append(s.declare_queryable(f"{self.prefix}/status", status, complete=True))
+            self._decls.append(s.liveliness().declare_token(f"{self.prefix}/alive"))
+        except zenoh.ZError as exc:
+            self.close()
+            raise BridgeError(self._open_error(exc)) from None
         log.info("zenoh: %s on %s", self._cfg.mode, ", ".join(self._cfg.listen) or "-")
 
+    def _open_error(self, exc: zenoh.ZError) -> str:
+        text = str(exc)
+        where = [e for e in (*self._cfg.listen, *self._cfg.connect) if e in text]
+        endpoints = ", ".join(where or self._cfg.listen or self._cfg.connect) or "-"
+        if "in use" in text or "os error 98" in text:
+            return f"{endpoints} is in use: is another dtxd running?"
+        return f"cannot open the Zenoh session ({self._cfg.mode} on {endpoints}): {_one_line(exc)}"
+
     def close(self) -> None:
+        for throttle in (self._bad_puts, self._failures, self._zenoh_errors):
+            throttle.flush()
+        self._pubs.clear()
+        self._decls.clear()
         if self._session is not None:
             self._session.close()
             self._session = None
@@ -114,6 +260,7 @@ class Bridge:
         return callback
 
     def _handle(self, name: str, payload: bytes, query: zenoh.Query | None) -> None:
+        key = f"{self.prefix}/{name}"  # replies go out under the concrete key, whatever the query's
         try:
             if name == "status":
                 reply = self._status()
@@ -121,20 +268,46 @@ class Bridge:
                 reply = self._handlers[name](payload)
                 self.accepted += 1
             if query is not None:
-                query.reply(query.key_expr, dumps({"ok": True, **reply}))
+                query.reply(key, dumps({"ok": True, **reply}))
         except CommandError as exc:
             self.rejected += 1
-            doc = {"ok": False, "key": f"{self.prefix}/{name}", "error": str(exc), "time": time.time()}
+            doc = {"ok": False, "key": key, "error": str(exc), "time": time.time()}
             if query is not None:
-                query.reply_err(dumps(doc))
+                self._reply_err(query, doc)
             else:
-                log.warning("dropped a bad put on %s: %s", doc["key"], exc)
-                self.publish("error", doc)
-        except Exception:  # never let a command take the daemon down
+                if self._bad_puts.allow(key, str(exc)):
+                    log.warning("dropped a bad put on %s: %s", key, exc)
+                self.publish("error", doc)  # every one: a put answers a put, never more
+        except Exception as exc:  # never let a command take the daemon down, nor flood its log
             self.rejected += 1
-            log.exception("command on %s failed", name)
+            self._failed(key, exc)
+            doc = {"ok": False, "key": key, "error": "internal error, see the daemon's log", "time": time.time()}
             if query is not None:
-                query.reply_err(dumps({"ok": False, "error": "internal error, see the daemon's log"}))
+                self._reply_err(query, doc)
+            else:
+                self._safely(key, self.publish, "error", doc)
         finally:
             if query is not None:
-                query.drop()
+                self._safely(key, query.drop)
+
+    def _failed(self, key: str, exc: Exception) -> None:
+        what = f"{type(exc).__name__}: {exc}"
+        if not self._failures.allow(key, what):
+            return
+        kind = (key, type(exc).__name__)
+        if kind in self._traced or len(self._traced) > 100:
+            log.error("command on %s failed: %s", key, what)
+        else:
+            self._traced.add(kind)
+            log.error("command on %s failed: %s", key, what, exc_info=exc)
+
+    def _reply_err(self, query: zenoh.Query, doc: dict) -> None:
+        self._safely(doc["key"], query.reply_err, dumps(doc))
+
+    def _safely(self, key: str, fn: Callable, *args) -> None:
+        """A Zenoh call on the way out of a command (the querier may be gone): its error is logged, throttled."""
+        try:
+            fn(*args)
+        except Exception as exc:
+            if self._zenoh_errors.allow(key, _one_line(exc)):
+                log.warning("zenoh: %s for %s failed: %s", getattr(fn, "__name__", "a call"), key, _one_line(exc))

@@ -19,7 +19,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"dtxd {__version__}")
     p.add_argument("--sim", action="store_true", help="shorthand for `dtxd run --sim`")
     p.add_argument("--config", type=Path, help="TOML config file (default: built-in defaults)")
-    sub = p.add_subparsers(dest="command")
+    # The global options are accepted after the subcommand too (`dtxd run --config F`, as the
+    # systemd unit writes it). SUPPRESS keeps a value given before the subcommand.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", type=Path, default=argparse.SUPPRESS, help="TOML config file")
+    sub = p.add_subparsers(dest="command", parser_class=_subparser(common))
 
     run = sub.add_parser("run", help="the daemon: on the robot, or on the twin with --sim")
     run.add_argument("--sim", action="store_true", help="run on the MuJoCo twin, in real time")
@@ -79,6 +83,16 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--out", type=Path, default=Path("models"), help="checkpoints and report (default models/)")
     train.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     return p
+
+
+def _subparser(common: argparse.ArgumentParser) -> type[argparse.ArgumentParser]:
+    """A subcommand parser class that inherits the global options of `common`."""
+
+    class Sub(argparse.ArgumentParser):
+        def __init__(self, **kwargs) -> None:
+            super().__init__(**kwargs, parents=[common])
+
+    return Sub
 
 
 def main(argv: list[str] | None = None) -> int:

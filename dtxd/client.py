@@ -13,7 +13,7 @@ import time
 
 import zenoh
 
-from dtxd.bridge import ZenohConfig, dumps, session_config
+from dtxd.bridge import BridgeError, ZenohConfig, dumps, session_config
 
 TIMEOUT = 3.0  # s to wait for the daemon's reply
 
@@ -25,6 +25,8 @@ class ClientError(RuntimeError):
 def _open(cfg: ZenohConfig) -> zenoh.Session:
     try:
         return zenoh.open(session_config(cfg, client=True))
+    except BridgeError as exc:
+        raise ClientError(str(exc)) from None
     except zenoh.ZError as exc:
         where = ", ".join(cfg.connect or cfg.listen)
         raise ClientError(f"cannot reach a dtxd daemon at {where}: {exc}") from None
@@ -55,37 +57,53 @@ def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> 
 
 
 def watch(cfg: ZenohConfig, robot: str | None, out=None, seconds: float | None = None) -> None:
-    """A live view: one line per control tick, and every hit and error as it comes."""
+    """A live view: one line per control tick, and every hit and error as it comes.
+
+    It follows the daemon's liveliness token: when the daemon goes, it says so and raises ClientError.
+    """
     out = out or sys.stdout
     with _open(cfg) as s:
         robot = find_robot(s, robot)
-        sub = s.declare_subscriber(f"dtxd/{robot}/**", zenoh.handlers.RingChannel(256))
+        prefix = f"dtxd/{robot}"
+        # Declared before the check that the daemon is there, so that no going away is missed.
+        alive = s.liveliness().declare_subscriber(f"{prefix}/alive", zenoh.handlers.FifoChannel(16))
+        if not any(r.ok is not None for r in s.liveliness().get(f"{prefix}/alive", timeout=TIMEOUT)):
+            raise ClientError(f"no daemon {prefix} alive")
+        sub = s.declare_subscriber(f"{prefix}/**", zenoh.handlers.RingChannel(256))
         end = time.monotonic() + seconds if seconds else None
-        print(f"watching dtxd/{robot} (Ctrl-C to stop)", file=out)
+        print(f"watching {prefix} (Ctrl-C to stop)", file=out, flush=True)
         while end is None or time.monotonic() < end:
             sample = sub.try_recv()
-            if sample is None:
-                time.sleep(0.01)
+            if sample is not None:
+                line = _line(str(sample.key_expr).removeprefix(f"{prefix}/"), sample.payload.to_bytes())
+                if line is not None:
+                    print(line, file=out, flush=True)
                 continue
-            print(
-                _line(str(sample.key_expr).removeprefix(f"dtxd/{robot}/"), json.loads(sample.payload.to_bytes())),
-                file=out,
-                flush=True,
+            token = alive.try_recv()
+            if token is not None and token.kind == zenoh.SampleKind.DELETE:
+                print(f"daemon {prefix} is gone", file=out, flush=True)
+                raise ClientError(f"daemon {prefix} is gone: its liveliness token {prefix}/alive was withdrawn")
+            if token is None:
+                time.sleep(0.01)
+
+
+def _line(key: str, payload: bytes) -> str | None:
+    """The line for a sample on `key`; None for a key it does not show (state, cmd/...) or a payload it cannot read."""
+    try:
+        doc = json.loads(payload)
+        if key == "control":
+            target = max(doc["target"]) if doc["target"] else 0.0
+            predicted = max(doc["predicted"]) if doc.get("predicted") else float("nan")
+            cmd = ", ".join(f"{u:+.2f}" for u in doc["command"])
+            return (
+                f"tick {doc['tick']:6d} {doc['mode']:5s} target(max) {target:4.2f} predicted(max) {predicted:5.2f}"
+                f" measured {doc['measured']:5.2f}  u [{cmd}] N m  compute {doc['compute_ms']:5.1f} ms"
+                f"  slack {doc['slack_ms']:6.1f} ms  overruns {doc['overruns']}"
             )
-
-
-def _line(key: str, doc: dict) -> str:
-    if key == "control":
-        target = max(doc["target"]) if doc["target"] else 0.0
-        predicted = max(doc["predicted"]) if doc.get("predicted") else float("nan")
-        cmd = ", ".join(f"{u:+.2f}" for u in doc["command"])
-        return (
-            f"tick {doc['tick']:6d} {doc['mode']:5s} target(max) {target:4.2f} predicted(max) {predicted:5.2f}"
-            f" measured {doc['measured']:5.2f}  u [{cmd}] N m  compute {doc['compute_ms']:5.1f} ms"
-            f"  slack {doc['slack_ms']:6.1f} ms  overruns {doc['overruns']}"
-        )
-    if key == "event/hit":
-        return f"HIT volume {doc['volume']:.2f}"
-    if key == "error":
-        return f"ERROR {doc.get('key', doc.get('source', ''))}: {doc.get('error')}"
-    return ""
+        if key == "event/hit":
+            return f"HIT volume {doc['volume']:.2f}"
+        if key == "error":
+            return f"ERROR {doc.get('key', doc.get('source', ''))}: {doc.get('error')}"
+    except (ValueError, KeyError, TypeError, AttributeError):
+        return None
+    return None

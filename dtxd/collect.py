@@ -5,6 +5,10 @@ On the robot the drivers talk to the hardware; with `--sim` they talk to the twi
 (absolute deadlines) read the servos, take the newest camera frame and the audio window that
 ends at the tick, turn them into DTXNET's inputs, choose the next random torque, send it and
 record the step. Overruns are counted; the loop skips ahead and never bursts.
+
+SIGTERM and SIGINT stop it cleanly, as they stop the daemon: the loop ends after the current
+step, the dataset is flushed and closed with its counters, torque goes off and the drivers and
+twins close (the microphone twin's temporary directory with them).
 """
 
 from __future__ import annotations
@@ -13,7 +17,9 @@ import contextlib
 import dataclasses
 import logging
 import math
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -113,15 +119,20 @@ def collect(
         "versions": versions(),
     }
     stats = {"overruns": 0, "hits": 0, "watchdog_expiries": 0, "bus_restarts": 0}
-    with open_devices(cfg, sim, c.seed) as dev:
+    done = 0
+    with StopSignals() as stop, open_devices(cfg, sim, c.seed) as dev:
         pipeline = ImagePipeline(dev.background, cfg.image)
         writer = DatasetWriter(out, attrs, dev.background)
-        wait_for_sensors(dev, cfg.sound.window)
         t0 = next_tick = time.monotonic()
         last_frame_seq, mask, flow = -1, None, None
         loud = False
         try:
+            if not stop.received:
+                wait_for_sensors(dev, cfg.sound.window)
+                t0 = next_tick = time.monotonic()
             for k in range(steps):
+                if stop.received:
+                    break
                 now = time.monotonic()
                 if now < next_tick:
                     time.sleep(next_tick - now)
@@ -149,14 +160,50 @@ def collect(
                     skipped = math.floor((time.monotonic() - next_tick) / period) + 1
                     stats["overruns"] += skipped
                     next_tick += skipped * period
+                done = k + 1
                 if progress is not None:
                     progress(k + 1, steps, stats)
         finally:
-            writer.set_attr("overruns", stats["overruns"])
-            writer.set_attr("watchdog_expiries", stats["watchdog_expiries"])
-            writer.set_attr("bus_restarts", stats["bus_restarts"])
-            writer.close()
+            if stop.received:
+                if progress is not None:
+                    sys.stderr.write("\n")  # end the progress line before the log lines
+                log.warning("%s received: collection stopped after %d of %d steps", stop.received, done, steps)
+            try:
+                for key in ("overruns", "watchdog_expiries", "bus_restarts", "hits"):
+                    writer.set_attr(key, stats[key])
+            finally:
+                writer.close()
+            log.info("dataset %s closed with %d steps", out, writer.n_steps)
     return out
+
+
+class StopSignals:
+    """SIGTERM and SIGINT set `received` (the signal's name) instead of ending the process.
+
+    The collection loop checks it every step, so it stops between steps and everything is
+    closed in order. The handlers before are restored on exit; outside the main thread (where
+    Python cannot install handlers) this does nothing.
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.received: str | None = None
+        self._previous: dict[int, object] = {}
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.received = signal.Signals(signum).name  # only a flag: the loop logs and stops
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
 
 
 def json_safe(value: object) -> object:

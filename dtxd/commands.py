@@ -18,6 +18,7 @@ SCHEMA = 1
 MAX_PAYLOAD = 4096  # bytes
 MAX_HITS = 64  # hits in one cmd/target payload
 MAX_AHEAD = 3600.0  # s: the farthest future a hit may be scheduled
+MAX_DEPTH = 8  # nested objects and arrays in one payload; {"hits": [{...}]} is 3
 PATTERNS = ("constant", "random", "off")
 
 
@@ -36,13 +37,40 @@ class EstopCommand:
     engage: bool
 
 
+def _depth(payload: bytes) -> int:
+    """How deep objects and arrays nest in the payload, brackets inside strings not counted."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for byte in payload:  # UTF-8 never has these ASCII bytes inside a multi-byte character
+        if in_string:
+            if escaped:
+                escaped = False
+            elif byte == 0x5C:  # backslash
+                escaped = True
+            elif byte == 0x22:  # "
+                in_string = False
+        elif byte == 0x22:
+            in_string = True
+        elif byte in (0x5B, 0x7B):  # [ {
+            depth += 1
+            deepest = max(deepest, depth)
+        elif byte in (0x5D, 0x7D):  # ] }
+            depth -= 1
+    return deepest
+
+
 def _decode(payload: bytes) -> dict:
     if len(payload) > MAX_PAYLOAD:
         raise CommandError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
+    # Checked before json, whose recursion would end in a RecursionError: only when it could matter.
+    if payload.count(b"[") + payload.count(b"{") > MAX_DEPTH and (depth := _depth(payload)) > MAX_DEPTH:
+        raise CommandError(f"payload nests too deeply: {depth} levels of objects and arrays, at most {MAX_DEPTH}")
     try:
         doc = json.loads(payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CommandError(f"payload is not JSON: {exc}") from None
+    except RecursionError:
+        raise CommandError(f"payload nests too deeply: at most {MAX_DEPTH} levels of objects and arrays") from None
     if not isinstance(doc, dict):
         raise CommandError("payload must be a JSON object")
     if doc.get("v") != SCHEMA:

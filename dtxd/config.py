@@ -9,6 +9,7 @@ names the file, the section and the key. `systemd/dtxd.toml` lists every key wit
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -19,7 +20,7 @@ import tomlkit
 
 from drivers.d435 import D435Config
 from drivers.mic import MicConfig
-from drivers.xm430 import XM430Config
+from drivers.xm430 import TORQUE_CEILING, XM430Config
 from dtxd.babble import BabbleConfig
 from dtxd.bridge import ZenohConfig
 from dtxd.dtxnet.control import ControlConfig
@@ -30,6 +31,45 @@ from dtxd.perception.task import SoundCalibration
 
 class ConfigError(ValueError):
     """A configuration that cannot be used; the message names the file, section and key."""
+
+
+_TQ = (-TORQUE_CEILING, TORQUE_CEILING, "N m")
+# The range of every float key (both ends included), README "Configuration". A key of a tuple
+# applies to each item; "key[i]" to one position. Nothing non-finite is ever accepted.
+RANGES: dict[str, tuple[float, float, str]] = {
+    "xm430.torque_constant": (0.1, 10.0, "N m/A"),
+    "xm430.current_unit": (1e-4, 1e-2, "A"),
+    "xm430.torque_limit": (0.01, TORQUE_CEILING, "N m"),
+    "d435.stop_timeout": (0.05, 30.0, "s"),
+    "mic.ring_seconds": (0.5, 60.0, "s"),
+    "mic.latency": (0.0, 1.0, "s"),
+    "mic.gap_tolerance": (0.001, 1.0, "s"),
+    "mic.gap_confirm": (0.01, 10.0, "s"),
+    "image.flow_scale": (0.1, 100.0, ""),
+    "image.farneback[0]": (0.1, 0.9, "pyramid scale"),
+    "image.farneback[5]": (0.5, 3.0, "poly sigma"),
+    "sound.v_thre": (1e-12, 1e12, "band peak"),
+    "sound.v_ref": (1e-12, 1e12, "band peak"),
+    "babble.du_max": (0.001, TORQUE_CEILING, "N m"),
+    "babble.u_min": _TQ,
+    "babble.u_max": _TQ,
+    "babble.theta_min": (-math.pi, math.pi, "rad"),
+    "babble.theta_max": (-math.pi, math.pi, "rad"),
+    "collect.rate": (1.0, 100.0, "Hz"),
+    "train.w_j": (0.0, 1e4, ""),
+    "train.w_i": (0.0, 1e4, ""),
+    "train.w_o": (0.0, 1e4, ""),
+    "train.alpha": (1.0, 1e3, ""),
+    "train.train_fraction": (0.05, 0.95, ""),
+    "train.lr": (1e-7, 1.0, ""),
+    "control.gamma_max": (0.0, 2 * TORQUE_CEILING, "N m"),
+    "control.u_min": _TQ,
+    "control.u_max": _TQ,
+    "control.alpha": (1.0, 1e3, ""),
+    "daemon.stale_joints": (0.01, 1.0, "s"),
+    "daemon.stale_frame": (0.01, 1.0, "s"),
+    "daemon.stale_audio": (0.01, 1.0, "s"),
+}
 
 
 @dataclass(frozen=True)
@@ -80,6 +120,7 @@ class DaemonConfig:
     stale_audio: float = 0.25  # s: older audio window, idem
     record: str = ""  # folder to record each run into as a dataset; empty: no recording
     threads: int = 1  # torch threads of the optimisation (the loop and the drivers need the other core)
+    state_dir: str = ""  # where the e-stop survives restarts; empty: $STATE_DIRECTORY, else ~/.local/state/dtxd
 
     def __post_init__(self) -> None:
         if min(self.stale_joints, self.stale_frame, self.stale_audio) <= 0 or self.threads < 1:
@@ -104,6 +145,9 @@ class Config:
     control: ControlConfig = field(default_factory=ControlConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+
+    def __post_init__(self) -> None:
+        cross_check(self)
 
 
 def _allowed(hint: object) -> tuple[type, ...]:
@@ -146,6 +190,42 @@ def _check_value(where: str, hint: object, default: object, value: object) -> ob
     return value
 
 
+def _check_range(where: str, key: str, value: object) -> None:
+    """A ConfigError naming `where` unless each float in `value` is finite and in RANGES[key]."""
+    items = list(enumerate(value)) if isinstance(value, tuple) else [(None, value)]
+    for i, v in items:
+        if not isinstance(v, float):
+            continue
+        at = where if i is None else f"{where}[{i}]"
+        if not math.isfinite(v):
+            raise ConfigError(f"{at}: must be a finite number, got {v}")
+        bounds = RANGES.get(key if i is None else f"{key}[{i}]") or RANGES.get(key)
+        if bounds is not None and not bounds[0] <= v <= bounds[1]:
+            lo, hi, unit = bounds
+            raise ConfigError(f"{at}: must be in [{lo:g}, {hi:g}]{' ' + unit if unit else ''}, got {v:g}")
+
+
+def cross_check(cfg: Config) -> None:
+    """ValueError naming the keys where sections disagree: commands beyond the servos' torque limit."""
+    limit = cfg.xm430.torque_limit
+    for name in ("control", "babble"):
+        sec = getattr(cfg, name)
+        for key in ("u_min", "u_max"):
+            if abs(getattr(sec, key)) > limit:
+                raise ValueError(
+                    f"{name}.{key} = {getattr(sec, key):g} N m is beyond xm430.torque_limit = {limit:g} N m"
+                )
+    if cfg.babble.du_max > limit:
+        raise ValueError(f"babble.du_max = {cfg.babble.du_max:g} N m is beyond xm430.torque_limit = {limit:g} N m")
+    b, motors = cfg.babble, len(cfg.xm430.ids)
+    if len(b.theta_min) != motors or len(b.theta_max) != motors:
+        raise ValueError(f"babble.theta_min and theta_max need one value per servo of xm430.ids ({motors})")
+    if not all(lo < hi for lo, hi in zip(b.theta_min, b.theta_max, strict=True)):
+        raise ValueError(f"babble.theta_min {b.theta_min} must be below babble.theta_max {b.theta_max}")
+    if cfg.control.u_min >= cfg.control.u_max or cfg.babble.u_min >= cfg.babble.u_max:
+        raise ValueError("u_min must be below u_max in [control] and [babble]")
+
+
 def _section(source: str, name: str, cls: type, table: object) -> object:
     if not isinstance(table, dict):
         raise ConfigError(f"{source}: [{name}] must be a table")
@@ -158,6 +238,7 @@ def _section(source: str, name: str, cls: type, table: object) -> object:
         if key not in known:
             raise ConfigError(f"{where}: unknown key; [{name}] has {', '.join(sorted(known))}")
         kwargs[key] = _check_value(where, hints[key], getattr(defaults, key), value)
+        _check_range(where, f"{name}.{key}", kwargs[key])
     try:
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:
@@ -181,7 +262,10 @@ def load(path: Path | None = None) -> Config:
         if name not in sections:
             raise ConfigError(f"{path}: unknown section [{name}]; known: {', '.join(sections)}")
         kwargs[name] = _section(str(path), name, type(getattr(Config(), name)), table)
-    return Config(**kwargs)
+    try:
+        return Config(**kwargs)
+    except ValueError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
 
 
 def store_calibration(path: Path, calibration: SoundCalibration) -> None:

@@ -17,6 +17,7 @@ import dataclasses
 import gc
 import logging
 import math
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -29,15 +30,15 @@ from drivers.base import Driver, DriverError, State
 from drivers.xm430 import WatchdogExpired
 from dtxd.bridge import Bridge
 from dtxd.collect import Devices, open_devices, wait_for_sensors
-from dtxd.commands import parse_estop, parse_pattern, parse_target
+from dtxd.commands import CommandError, parse_estop, parse_pattern, parse_target
 from dtxd.dataset import DatasetWriter, Step
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
-from dtxd.dtxnet.control import DTXNetController
+from dtxd.dtxnet.control import DTXNetController, NonFiniteError
 from dtxd.notify import sd_notify
 from dtxd.perception.image import ImagePipeline
 from dtxd.perception.sound import band_peak
-from dtxd.safety import Safety, SafetyConfig
-from dtxd.timeline import Pattern, Timeline, make_pattern, next_horizon
+from dtxd.safety import EstopLatch, Safety, SafetyConfig, excursion
+from dtxd.timeline import Pattern, Timeline, TimelineFull, make_pattern, next_horizon
 from dtxd.versions import versions
 
 log = logging.getLogger("dtxd")
@@ -68,11 +69,21 @@ class Daemon:
         self.model_hash = file_hash(Path(cfg.daemon.model))
         self.controller = DTXNetController(self.checkpoint, cfg.control)
         self.calibration = cfg.sound.calibration() or self.checkpoint.calibration
-        self.safety = Safety(SafetyConfig.of(cfg))
+        self.safety = Safety(SafetyConfig.of(cfg), EstopLatch(state_dir(cfg) / f"estop-{self.robot}.json"))
         self.timeline = Timeline()
         start = cfg.daemon.pattern if cfg.daemon.pattern != "auto" else ("constant" if sim else "off")
         self.pattern: Pattern = make_pattern(start, cfg.collect.rate, seed)
-        self.counters = {"ticks": 0, "overruns": 0, "hits": 0, "safe_ticks": 0, "watchdog_expiries": 0, "restarts": 0}
+        self.counters = {
+            "ticks": 0,
+            "overruns": 0,
+            "hits": 0,
+            "safe_ticks": 0,
+            "error_ticks": 0,
+            "watchdog_expiries": 0,
+            "restarts": 0,
+            "driver_errors": 0,
+        }
+        self.worst_excursion = 0.0  # rad past a soft limit, the furthest seen
         self.started = time.monotonic()
         self.bridge: Bridge | None = None
         self.devices: Devices | None = None
@@ -83,8 +94,10 @@ class Daemon:
     # -- commands (on the event loop) ------------------------------------------------------
     def on_target(self, payload: bytes) -> dict:
         hits = parse_target(payload)
-        for h in hits:
-            self.timeline.add(h)
+        try:
+            self.timeline.schedule(hits)
+        except TimelineFull as exc:
+            raise CommandError(str(exc)) from None
         return {"scheduled": len(hits), "pending": len(self.timeline.pending(time.monotonic()))}
 
     def on_pattern(self, payload: bytes) -> dict:
@@ -95,9 +108,14 @@ class Daemon:
 
     def on_estop(self, payload: bytes) -> dict:
         cmd = parse_estop(payload)
-        self.safety.estopped = cmd.engage
+        try:
+            self.safety.estopped = cmd.engage
+        except OSError as exc:  # engaged in memory all the same; a clear that cannot be stored is refused
+            log.error("e-stop file %s: %s", self.safety.latch.path, exc)
+            if not cmd.engage:
+                raise CommandError(f"cannot clear the e-stop: {self.safety.latch.path}: {exc}") from None
         log.warning("e-stop %s", "ENGAGED: torque off" if cmd.engage else "cleared")
-        return {"estop": cmd.engage}
+        return {"estop": cmd.engage, "persisted": str(self.safety.latch.path)}
 
     def status(self) -> dict:
         """The status document (queryable dtxd/<robot>/status)."""
@@ -120,6 +138,8 @@ class Daemon:
                 **self.counters,
                 "commands_rejected": self.bridge.rejected if self.bridge else 0,
                 "commands_clamped": self.safety.clamped,
+                "commands_braked": self.safety.braked,
+                "worst_excursion_rad": self.worst_excursion,
             },
             "drivers": drivers,
             "control": dataclasses.asdict(self.cfg.control),
@@ -134,9 +154,11 @@ class Daemon:
         handlers = {"cmd/target": self.on_target, "cmd/pattern": self.on_pattern, "cmd/estop": self.on_estop}
         self.bridge = Bridge(self.cfg.zenoh, self.robot, loop, handlers, self.status)
         try:
+            self.bridge.open()  # first: a second daemon on the same endpoint stops before it opens any device
+            if self.safety.estopped:
+                log.warning("e-stop engaged (kept in %s): torque off until cleared", self.safety.latch.path)
             with open_devices(self.cfg, self.sim, self.seed) as dev:
                 self.devices = dev
-                self.bridge.open()
                 await asyncio.get_running_loop().run_in_executor(None, wait_for_sensors, dev, self.cfg.sound.window)
                 self._warm_up()
                 # Start-up objects (model, twins, drivers) live as long as the process: keep them out of
@@ -147,7 +169,8 @@ class Daemon:
                 sd_notify(f"READY=1\nSTATUS=controlling {self.robot} with DTXNET {self.checkpoint.type}")
                 tasks = [asyncio.create_task(self._control(dev), name="control")]
                 tasks += [
-                    asyncio.create_task(self._supervise(d), name=f"supervise {d.name}") for d in (dev.camera, dev.mic)
+                    asyncio.create_task(self._supervise(d), name=f"supervise {d.name}")
+                    for d in (dev.bus, dev.camera, dev.mic)
                 ]
                 stopper = asyncio.create_task(stop.wait())
                 done, _ = await asyncio.wait([*tasks, stopper], return_when=asyncio.FIRST_COMPLETED)
@@ -178,21 +201,25 @@ class Daemon:
             (log.warning if mode in ("safe", "error") else log.info)("mode %s%s", mode, f": {reason}" if reason else "")
 
     async def _supervise(self, driver: Driver) -> None:
-        """Restart a driver that fell into ERROR, every 2 s until it works again."""
+        """Restart a driver that fell into ERROR, every 2 s until it works again; each error is published."""
         loop = asyncio.get_running_loop()
         while True:
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(0.1 if driver is self.devices.bus else 0.5)
             if driver.state is not State.ERROR:
                 continue
-            log.error("%s failed: %s; restarting it", driver.name, driver.error)
-            self.bridge.publish("error", {"source": driver.name, "error": driver.error, "time": time.time()})
+            self._driver_error(driver.name, driver.error)
             try:
                 await loop.run_in_executor(None, lambda: (driver.configure(), driver.activate()))
                 self.counters["restarts"] += 1
                 log.info("%s restarted", driver.name)
             except DriverError as exc:
-                log.error("%s restart failed: %s", driver.name, exc)
+                self._driver_error(driver.name, f"restart failed: {exc}")
                 await asyncio.sleep(2.0)
+
+    def _driver_error(self, source: str, error: str) -> None:
+        self.counters["driver_errors"] += 1
+        log.error("%s: %s", source, error)
+        self.bridge.publish("error", {"source": source, "error": error, "time": time.time()})
 
     def _stale(self, snap, joints_time: float) -> str:
         c = self.cfg.daemon
@@ -212,7 +239,7 @@ class Daemon:
         pipeline = ImagePipeline(dev.background, cfg.image)
         motors = len(cfg.xm430.ids)
         u_next, mask, flow, frame_seq, loud = np.zeros(motors), None, None, -1, False
-        inputs_time = math.nan
+        inputs_time, model_error = math.nan, ""
         recorder = self._recorder(dev)
         next_tick = time.monotonic()
         k = 0
@@ -221,33 +248,16 @@ class Daemon:
                 await asyncio.sleep(max(0.0, next_tick - time.monotonic()))
                 t = time.monotonic()
                 sd_notify("WATCHDOG=1")  # a hung loop stops these and systemd restarts the daemon
-                try:
-                    reading = await dev.bus.aread()
-                    joints_time = time.monotonic()
-                except WatchdogExpired:
-                    self.counters["watchdog_expiries"] += 1
-                    await loop.run_in_executor(None, dev.bus.rearm)
-                    reading, joints_time = await dev.bus.aread(), time.monotonic()
-                except DriverError as exc:
-                    self._set_mode("error", f"servo bus: {exc}")
-                    await asyncio.sleep(1.0)
-                    with contextlib.suppress(DriverError):
-                        await loop.run_in_executor(None, lambda: (dev.bus.configure(), dev.bus.activate()))
-                    next_tick = time.monotonic()
-                    continue
+                reading, joints_time = await self._read_bus(dev.bus)
                 snap = dev.cache.snapshot(t, cfg.sound.window)
-                stale = self._stale(snap, joints_time)
-                if self.safety.estopped:
-                    self._set_mode("estop", "e-stop engaged: torque off until cleared")
-                    u = self.safety.safe_command(motors)
-                elif stale:
-                    self._set_mode("safe", stale)
-                    self.counters["safe_ticks"] += 1
-                    u = self.safety.safe_command(motors)
+                u = self.safety.safe_command(motors)
+                if reading is None:
+                    self._set_mode("error", f"servo bus: {dev.bus.error}")
+                    self.counters["error_ticks"] += 1
                 else:
-                    self._set_mode("run")
-                    u = self.safety.filter(u_next, reading.angle)
-                await dev.bus.awrite(u)
+                    self.worst_excursion = max(self.worst_excursion, excursion(reading.angle, self.safety.config))
+                    u = self._command(u_next, reading, self._stale(snap, joints_time), model_error)
+                    await dev.bus.awrite(u)
                 # In run mode the command just written was computed from the frame captured at inputs_time.
                 sensor_to_command = time.monotonic() - inputs_time if self.mode == "run" else math.nan
 
@@ -258,19 +268,22 @@ class Daemon:
                 o = float(self.calibration.task_state(v))
                 if o > 0 and not loud:
                     self.counters["hits"] += 1
-                    self.bridge.publish("event/hit", {"time": time.time(), "volume": o, "v": v, "tick": k})
+                    self.bridge.publish("event/hit", {"time": time.time(), "volume": o, "band_peak": v, "tick": k})
                 loud = o > 0
 
                 horizon = next_horizon(self.timeline, self.pattern, k, t, period, T)
 
                 started = time.perf_counter()
-                result = None
-                if self.mode == "run" and mask is not None:
+                result, model_error = None, ""
+                if self.mode in ("run", "error") and reading is not None and mask is not None:
                     joints = np.concatenate([reading.angle, reading.velocity, reading.torque])
                     image = np.concatenate([mask[None].astype(np.float32), flow])
-                    result = await loop.run_in_executor(self._pool, self.controller.step, joints, image, horizon)
-                    u_next, inputs_time = result.u_send, snap.frame_time
-                else:
+                    try:
+                        result = await loop.run_in_executor(self._pool, self.controller.step, joints, image, horizon)
+                        u_next, inputs_time = result.u_send, snap.frame_time
+                    except NonFiniteError as exc:
+                        model_error = f"DTXNET: {exc}"
+                if result is None:
                     self.controller.reset()
                     u_next, inputs_time = np.zeros(motors), math.nan
                 timing = {
@@ -279,7 +292,7 @@ class Daemon:
                     "sensor_to_command_ms": None if math.isnan(sensor_to_command) else 1e3 * sensor_to_command,
                 }
                 self._publish(k, reading, u, o, v, horizon, result, timing)
-                if recorder is not None:
+                if recorder is not None and reading is not None:
                     recorder.append(Step(t, reading.angle, reading.velocity, reading.torque, u, mask, flow, o, v))
                 k += 1
                 self.counters["ticks"] = k
@@ -291,6 +304,38 @@ class Daemon:
         finally:
             if recorder is not None:
                 recorder.close()
+
+    async def _read_bus(self, bus) -> tuple[object | None, float]:
+        """This tick's servo reading and its time; None while the bus is in ERROR (its supervisor restarts it)."""
+        if bus.state is not State.ACTIVE:
+            return None, math.nan
+        try:
+            return await bus.aread(), time.monotonic()
+        except WatchdogExpired:
+            self.counters["watchdog_expiries"] += 1
+            await asyncio.get_running_loop().run_in_executor(None, bus.rearm)
+            return await bus.aread(), time.monotonic()
+        except DriverError as exc:
+            if bus.state is not State.ERROR:
+                bus.fail(str(exc))
+            return None, math.nan
+
+    def _command(self, u_next: np.ndarray, reading, stale: str, model_error: str) -> np.ndarray:
+        """This tick's mode and the command it sends: e-stop, then stale sensors, then a model fault, then run."""
+        motors = len(u_next)
+        if self.safety.estopped:
+            self._set_mode("estop", "e-stop engaged: torque off until cleared")
+            return self.safety.safe_command(motors)
+        if stale:
+            self._set_mode("safe", stale)
+            self.counters["safe_ticks"] += 1
+            return self.safety.safe_command(motors)
+        if model_error:
+            self._set_mode("error", model_error)
+            self.counters["error_ticks"] += 1
+            return self.safety.safe_command(motors)
+        self._set_mode("run")
+        return self.safety.filter(u_next, reading.angle, reading.velocity)
 
     def _recorder(self, dev: Devices) -> DatasetWriter | None:
         if not self.cfg.daemon.record:
@@ -309,11 +354,12 @@ class Daemon:
                 "time": now,
                 "tick": k,
                 "mode": self.mode,
-                "angle": reading.angle.tolist(),
-                "velocity": reading.velocity.tolist(),
-                "torque": reading.torque.tolist(),
+                "reason": self.reason,
+                "angle": reading.angle.tolist() if reading is not None else None,
+                "velocity": reading.velocity.tolist() if reading is not None else None,
+                "torque": reading.torque.tolist() if reading is not None else None,
                 "o": o,
-                "v": v,
+                "band_peak": v,
             },
         )
         self.last = {
@@ -327,10 +373,24 @@ class Daemon:
             **timing,
             "overruns": self.counters["overruns"],
             "mode": self.mode,
+            "reason": self.reason,
         }
         self.bridge.publish("control", self.last)
         for listener in self.tick_listeners:
             listener(self.last)
+
+
+def state_dir(cfg) -> Path:
+    """Where the daemon keeps what must survive a restart (the e-stop).
+
+    [daemon] state_dir, else systemd's $STATE_DIRECTORY (StateDirectory=dtxd: /var/lib/dtxd), else
+    $XDG_STATE_HOME/dtxd (~/.local/state/dtxd).
+    """
+    if cfg.daemon.state_dir:
+        return Path(cfg.daemon.state_dir)
+    if os.environ.get("STATE_DIRECTORY"):
+        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
+    return Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "dtxd"
 
 
 @contextlib.contextmanager

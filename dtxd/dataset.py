@@ -11,19 +11,26 @@ The group's attributes hold the format, the config, the seed, the versions and `
 number of complete steps. The writer appends a second of steps to every array and only then
 raises `n_steps` (Zarr's local store writes each file atomically), so a run killed at any
 moment keeps every step up to its last flush, and readers ignore anything beyond `n_steps`.
+
+Every chunk is written, all-zero ones included (`all_chunks` in the attributes), each with a
+zstd checksum: Zarr reads a missing chunk as zeros, so `open_run` checks that every chunk up to
+`n_steps` is there and decodes, and names the array and the steps of the first one that is not.
 """
 
 from __future__ import annotations
 
 import datetime
 import hashlib
+import itertools
 import json
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zarr
+from zarr.codecs import ZstdCodec
 
 FORMAT = "dtxd-dataset"
 VERSION = 1
@@ -38,6 +45,9 @@ STEP_ARRAYS = {
     "o": ((), "float32"),
     "v": ((), "float32"),
 }
+# Zarr skips chunks that hold only the fill value (they read back as zeros): this writer writes
+# them all, so that a missing chunk file is damage; runs from before it lack `all_chunks`.
+_ARRAY_OPTIONS = {"compressors": ZstdCodec(level=0, checksum=True), "config": {"write_empty_chunks": True}}
 
 
 class DatasetError(ValueError):
@@ -75,12 +85,18 @@ class DatasetWriter:
         self.path = path
         self.flush_every = flush_every
         self._root = zarr.open_group(str(path), mode="w-")
+
+        def create(name: str, shape: tuple[int, ...], chunks: tuple[int, ...], dtype: str) -> zarr.Array:
+            return self._root.create_array(name, shape=shape, chunks=chunks, dtype=dtype, **_ARRAY_OPTIONS)
+
+        # The handles keep write_empty_chunks (a run-time setting that `self._root[name]` would lose).
+        self._arrays = {}
         for name, (shape, dtype) in STEP_ARRAYS.items():
             chunk = (1024,) if not shape else (flush_every, *shape)
-            self._root.create_array(name, shape=(0, *shape), chunks=chunk, dtype=dtype)
-        self._root.create_array("raw_frames", shape=(0, *frame_shape), chunks=(1, *frame_shape), dtype="uint8")
-        self._root.create_array("raw_index", shape=(0,), chunks=(256,), dtype="int64")
-        bg = self._root.create_array("background", shape=background.shape, dtype="uint8")
+            self._arrays[name] = create(name, (0, *shape), chunk, dtype)
+        self._arrays["raw_frames"] = create("raw_frames", (0, *frame_shape), (1, *frame_shape), "uint8")
+        self._arrays["raw_index"] = create("raw_index", (0,), (256,), "int64")
+        bg = create("background", background.shape, background.shape, "uint8")
         bg[...] = background
         self._root.attrs.update(
             {
@@ -88,6 +104,7 @@ class DatasetWriter:
                 "version": VERSION,
                 "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
                 "n_steps": 0,
+                "all_chunks": True,
                 **attrs,
             }
         )
@@ -124,10 +141,10 @@ class DatasetWriter:
         try:
             for name in STEP_ARRAYS:
                 rows = np.stack([np.asarray(getattr(s, name)) for s in batch])
-                self._root[name].append(rows.astype(STEP_ARRAYS[name][1]))
+                self._arrays[name].append(rows.astype(STEP_ARRAYS[name][1]))
             if raw:
-                self._root["raw_frames"].append(np.stack([f for _, f in raw]))
-                self._root["raw_index"].append(np.array([i for i, _ in raw], dtype="int64"))
+                self._arrays["raw_frames"].append(np.stack([f for _, f in raw]))
+                self._arrays["raw_index"].append(np.array([i for i, _ in raw], dtype="int64"))
             self.n_steps += len(batch)
             self._root.attrs["n_steps"] = self.n_steps
         except BaseException as exc:  # reported by the next append, flush or close
@@ -182,41 +199,131 @@ class Run:
 
 
 def open_run(path: Path) -> Run:
-    """Read a run, checking its format; a DatasetError names what is wrong."""
+    """Read a run, checking its format and that every chunk up to `n_steps` is there and decodes.
+
+    A DatasetError names what is wrong: the metadata file, or the array and the steps.
+    """
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"no dataset at {path}")
-    try:
-        root = zarr.open_group(str(path), mode="r")
-        attrs = dict(root.attrs)
-    except Exception as exc:
-        raise DatasetError(f"{path} is not a readable Zarr dataset: {exc}") from exc
+    root, attrs = _open_group(path)
     if attrs.get("format") != FORMAT:
         raise DatasetError(f"{path} is not a dtxd dataset (format {attrs.get('format')!r})")
     if attrs.get("version") != VERSION:
         raise DatasetError(f"{path} has dataset version {attrs.get('version')}, this dtxd reads {VERSION}")
-    n = int(attrs.get("n_steps", 0))
+    n = attrs.get("n_steps", 0)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise DatasetError(f"{path}: n_steps in {path / 'zarr.json'} is {n!r}, not a number of steps")
+    # Runs from before `all_chunks` may lack all-zero chunks legitimately; their time never is.
+    checked = set(STEP_ARRAYS) if attrs.get("all_chunks") is True else {"time"}
     arrays = {}
-    for name, (shape, _) in STEP_ARRAYS.items():
-        try:
-            arr = root[name]
-        except KeyError:
-            raise DatasetError(f"{path} lacks the array {name!r}") from None
-        if tuple(arr.shape[1:]) != shape or arr.shape[0] < n:
-            raise DatasetError(f"{path}: array {name!r} has shape {arr.shape}, expected ({n}, {shape})")
-        try:
-            arrays[name] = np.asarray(arr[:n])
-        except Exception as exc:
-            raise DatasetError(f"{path}: array {name!r} cannot be read: {exc}") from exc
+    for name, (shape, dtype) in STEP_ARRAYS.items():
+        arr = _open_array(root, path, name)
+        if tuple(arr.shape[1:]) != shape or arr.shape[0] < n or arr.dtype != np.dtype(dtype):
+            raise DatasetError(
+                f"{path}: array {name!r} is {arr.dtype} of shape {arr.shape}, expected {dtype} of shape {(n, *shape)}"
+            )
+        if name in checked:
+            _check_chunks(arr, path, name, n)
+        arrays[name] = _read(arr, path, name, n)
     if n == 0:
         raise DatasetError(f"{path} holds no complete step")
-    return Run(path, attrs, arrays, np.asarray(root["background"][...]))
+    bg = _open_array(root, path, "background")
+    if attrs.get("all_chunks") is True:
+        _check_chunks(bg, path, "background", bg.shape[0], unit="rows")
+    return Run(path, attrs, arrays, _read(bg, path, "background", bg.shape[0], unit="rows"))
+
+
+def _metadata(file: Path) -> dict:
+    """The parsed Zarr v3 metadata document at `file`, or a DatasetError naming it."""
+    try:
+        doc = json.loads(file.read_bytes())
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{file} is damaged: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("zarr_format") != 3 or doc.get("node_type") not in ("group", "array"):
+        raise DatasetError(f"{file} is damaged: not Zarr v3 metadata")
+    if not isinstance(doc.get("attributes", {}), dict):
+        raise DatasetError(f"{file} is damaged: its attributes are not a mapping")
+    return doc
+
+
+def _open_group(path: Path) -> tuple[zarr.Group, dict]:
+    meta = path / "zarr.json"
+    if not meta.is_file():
+        raise DatasetError(f"{path} is not a readable Zarr dataset: no {meta}")
+    try:
+        doc = _metadata(meta)
+        if doc["node_type"] != "group":
+            raise DatasetError(f"{meta} describes an array, not a group")
+        root = zarr.open_group(str(path), mode="r")
+        return root, dict(root.attrs)
+    except Exception as exc:
+        raise DatasetError(f"{path} is not a readable Zarr dataset: {exc}") from exc
+
+
+def _open_array(root: zarr.Group, path: Path, name: str) -> zarr.Array:
+    meta = path / name / "zarr.json"
+    if not meta.is_file():
+        raise DatasetError(f"{path} lacks the array {name!r} (no {meta})")
+    _metadata(meta)
+    try:
+        arr = root[name]
+    except Exception as exc:
+        raise DatasetError(f"{meta}: the array {name!r} cannot be opened: {exc}") from exc
+    if not isinstance(arr, zarr.Array):
+        raise DatasetError(f"{meta}: {name!r} is not an array")
+    return arr
+
+
+def _chunk_files(arr: zarr.Array, folder: Path, i: int) -> list[Path]:
+    """The files of the i-th chunk along axis 0 (every chunk across the other axes)."""
+    across = [range(math.ceil(s / c)) for s, c in zip(arr.shape[1:], arr.chunks[1:], strict=True)]
+    return [folder / arr.metadata.encode_chunk_key((i, *rest)) for rest in itertools.product(*across)]
+
+
+def _rows(arr: zarr.Array, i: int, n: int, unit: str) -> str:
+    """The rows (steps) below n that the i-th chunk along axis 0 holds, in words."""
+    first, last = i * arr.chunks[0], min((i + 1) * arr.chunks[0], n) - 1
+    return f"{unit} {first}-{last}" if last > first else f"{unit.rstrip('s')} {first}"
+
+
+def _check_chunks(arr: zarr.Array, path: Path, name: str, n: int, unit: str = "steps") -> None:
+    """Every chunk file holding rows 0..n-1 exists (Zarr would read a missing one as zeros)."""
+    missing = [(i, f) for i in range(math.ceil(n / arr.chunks[0])) for f in _chunk_files(arr, path / name, i)]
+    missing = [(i, f) for i, f in missing if not f.is_file()]
+    if missing:
+        i, f = missing[0]
+        more = f"; {len(missing) - 1} more chunk(s) missing" if len(missing) > 1 else ""
+        raise DatasetError(f"{path}: array {name!r} lacks {_rows(arr, i, n, unit)} (no chunk file {f}{more})")
+
+
+def _read(arr: zarr.Array, path: Path, name: str, n: int, unit: str = "steps") -> np.ndarray:
+    """Rows 0..n-1 of an array; a chunk that does not decode is named with its rows."""
+    try:
+        return np.asarray(arr[:n])
+    except Exception as exc:
+        c = arr.chunks[0]
+        for i in range(math.ceil(n / c)):
+            try:
+                arr[i * c : min((i + 1) * c, n)]
+            except Exception:
+                files = " ".join(str(f) for f in _chunk_files(arr, path / name, i))
+                where = _rows(arr, i, n, unit)
+                raise DatasetError(f"{path}: array {name!r} cannot be read at {where} ({files}): {exc}") from exc
+        raise DatasetError(f"{path}: array {name!r} cannot be read: {exc}") from exc
 
 
 def raw_frames(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """The raw camera frames of a run and the steps they belong to."""
-    root = zarr.open_group(str(path), mode="r")
-    n = int(root.attrs.get("n_steps", 0))
-    index = np.asarray(root["raw_index"][:])
+    path = Path(path)
+    root, attrs = _open_group(path)
+    n = int(attrs.get("n_steps", 0))
+    index_arr, frames_arr = _open_array(root, path, "raw_index"), _open_array(root, path, "raw_frames")
+    if attrs.get("all_chunks") is True:
+        _check_chunks(index_arr, path, "raw_index", index_arr.shape[0], unit="rows")
+    index = _read(index_arr, path, "raw_index", index_arr.shape[0], unit="rows")
     keep = index < n
-    return np.asarray(root["raw_frames"][: int(keep.sum())]), index[keep]
+    count = int(keep.sum())
+    if attrs.get("all_chunks") is True:
+        _check_chunks(frames_arr, path, "raw_frames", count, unit="frames")
+    return _read(frames_arr, path, "raw_frames", count, unit="frames"), index[keep]

@@ -82,7 +82,7 @@ class Oracle:
         sim.copy_from(world)
         heard, o = audio[-self.window :], np.zeros(len(u))
         for i, u_i in enumerate(u):
-            sim.step(u_i if i == 0 else self._safety.filter(u_i, sim.joint_state().angle))
+            sim.step(u_i if i == 0 else self._safety.filter(u_i, *_angle_velocity(sim)))
             heard = np.concatenate([heard, sim.pull_audio()])[-self.window :]
             o[i] = self.calibration.task_state(band_peak(heard, fs))
         return o, sim.joint_state().angle
@@ -171,7 +171,7 @@ def run_oracle(
     for k in range(ticks):
         t = world.time
         v = band_peak(audio[-window:], world.params.sound.sample_rate)
-        u = safety.filter(u_next, world.joint_state().angle)
+        u = safety.filter(u_next, *_angle_velocity(world))
         horizon = next_horizon(timeline, pattern, k, t, period, T)
         started = time.perf_counter()
         result = planner.step(world, audio, u, horizon)
@@ -196,3 +196,9 @@ def run_oracle(
             print(f"  oracle {k + 1}/{ticks} ticks", file=sys.stderr, flush=True)
     world.close()
     return records
+
+
+def _angle_velocity(world: World) -> tuple[np.ndarray, np.ndarray]:
+    """What the safety layer reads of a world: the motors' angles and velocities."""
+    js = world.joint_state()
+    return js.angle, js.velocity

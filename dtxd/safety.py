@@ -1,43 +1,115 @@
-"""The safety layer below the optimiser: torque clamp, soft joint limits and the e-stop."""
+"""The safety layer below the optimiser: torque ceiling, velocity-aware soft limits, e-stop."""
 
 from __future__ import annotations
 
+import json
+import logging
+import math
+import os
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from drivers.xm430 import TORQUE_CEILING
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class SafetyConfig:
     """Limits every command passes through, whatever computed it."""
 
-    torque_limit: float = 0.3  # N m, each motor
+    torque_limit: float = 0.3  # N m, each motor (at most TORQUE_CEILING)
     theta_min: tuple[float, ...] = (-1.2, -1.5)  # rad, soft joint limits
     theta_max: tuple[float, ...] = (0.6, 1.5)  # rad
     push_back: float = 0.1  # N m towards the inside past a soft limit (the collection's du_max)
+    brake_decel: float = 10.0  # rad/s^2 the arm is assumed to stop at under full braking torque
+    brake_lead: float = 1.0  # control periods before a brake command takes effect
+    period: float = 1.0 / 15.0  # s, the control period
     safe_torque: float = 0.0  # N m held in safe mode (stale sensors)
+
+    def __post_init__(self) -> None:
+        if not 0 < self.torque_limit <= TORQUE_CEILING:
+            raise ValueError(f"torque_limit must be in (0, {TORQUE_CEILING}] N m, got {self.torque_limit}")
+        if abs(self.safe_torque) > self.torque_limit:
+            raise ValueError(f"safe_torque {self.safe_torque} exceeds torque_limit {self.torque_limit}")
 
     @classmethod
     def of(cls, cfg) -> SafetyConfig:
         """The limits of a whole dtxd `Config`: the servos' torque limit, the babbling's soft limits."""
-        return cls(torque_limit=cfg.xm430.torque_limit, theta_min=cfg.babble.theta_min, theta_max=cfg.babble.theta_max)
+        return cls(
+            torque_limit=cfg.xm430.torque_limit,
+            theta_min=cfg.babble.theta_min,
+            theta_max=cfg.babble.theta_max,
+            period=1.0 / cfg.collect.rate,
+        )
+
+
+class EstopLatch:
+    """The e-stop, kept in a file so that it survives a crash and a restart; None: memory only.
+
+    An unreadable file counts as engaged: a latch that cannot be read must not release the arm.
+    """
+
+    def __init__(self, path: Path | None = None) -> None:
+        self.path = path
+        self._engaged = False
+        if path is not None and path.exists():
+            try:
+                self._engaged = bool(json.loads(path.read_text())["estop"])
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                log.error("e-stop file %s is unreadable (%s): holding the e-stop engaged", path, exc)
+                self._engaged = True
+
+    @property
+    def engaged(self) -> bool:
+        return self._engaged
+
+    def set(self, engaged: bool) -> None:
+        """Engage or clear; the file is written (atomically) before the call returns."""
+        self._engaged = engaged
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        with tmp.open("w") as f:
+            json.dump({"estop": engaged, "time": time.time()}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
 
 
 class Safety:
-    """Clamps commands, pushes back past the soft limits, and holds the e-stop."""
+    """Clamps commands, brakes before the soft limits, pushes back past them, holds the e-stop."""
 
-    def __init__(self, config: SafetyConfig | None = None) -> None:
+    def __init__(self, config: SafetyConfig | None = None, latch: EstopLatch | None = None) -> None:
         self.config = config or SafetyConfig()
-        self.estopped = False
-        self.clamped = 0  # commands that needed clamping or a push back
+        self.latch = latch or EstopLatch()
+        self.clamped = 0  # commands that needed clamping, a brake or a push back
+        self.braked = 0  # commands replaced by a brake
 
-    def filter(self, u: np.ndarray, angle: np.ndarray) -> np.ndarray:
-        """The command to send for the optimiser's `u` at these joint angles (N m)."""
+    @property
+    def estopped(self) -> bool:
+        return self.latch.engaged
+
+    @estopped.setter
+    def estopped(self, engaged: bool) -> None:
+        self.latch.set(engaged)
+
+    def filter(self, u: np.ndarray, angle: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """The command to send for the optimiser's `u` at these joint angles (rad) and velocities (rad/s)."""
         c = self.config
         if self.estopped:
             return np.zeros_like(u)
         out = np.clip(np.nan_to_num(np.asarray(u, dtype=float), nan=0.0), -c.torque_limit, c.torque_limit)
         lo, hi = np.asarray(c.theta_min), np.asarray(c.theta_max)
+        if self._heading_past(angle, velocity, lo, hi):
+            # Stop the whole arm, not one joint: a swinging elbow drags the shoulder past its limit
+            # against the shoulder's own full torque.
+            out = -c.torque_limit * np.sign(velocity)
+            self.braked += 1
         # Past a soft limit the command must point back inside, at least push_back strong.
         out = np.where(angle > hi, np.minimum(out, -c.push_back), out)
         out = np.where(angle < lo, np.maximum(out, c.push_back), out)
@@ -45,6 +117,19 @@ class Safety:
             self.clamped += 1
         return out
 
+    def _heading_past(self, angle: np.ndarray, velocity: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """Whether a joint, braked from the next period on, would stop past its soft limit."""
+        c = self.config
+        omega = np.nan_to_num(np.asarray(velocity, dtype=float))
+        stop = angle + omega * c.brake_lead * c.period + omega * np.abs(omega) / (2 * c.brake_decel)
+        return bool(np.any(((stop > hi) & (omega > 0)) | ((stop < lo) & (omega < 0))))
+
     def safe_command(self, motors: int) -> np.ndarray:
         """What safe mode holds: the configured torque (zero by default)."""
         return np.full(motors, 0.0 if self.estopped else self.config.safe_torque)
+
+
+def excursion(angle: np.ndarray, config: SafetyConfig) -> float:
+    """How far (rad) the furthest joint is past its soft limit; 0 inside."""
+    past = np.maximum(np.asarray(angle) - config.theta_max, np.asarray(config.theta_min) - np.asarray(angle))
+    return max(0.0, float(np.max(past))) if np.all(np.isfinite(past)) else math.inf

@@ -14,7 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 MAX_VOLUME = 2.0  # the paper's targets are in [0, 2]
-MAX_PENDING = 10_000  # scheduled hits kept at most: a flood of commands cannot exhaust memory
+MAX_PENDING = 10_000  # hits a client may have scheduled at once: a flood cannot exhaust memory
+
+
+class TimelineFull(ValueError):
+    """A batch of hits that does not fit in the schedule; none of it was scheduled."""
 
 
 @dataclass(frozen=True, order=True)
@@ -26,54 +30,75 @@ class Target:
 
 
 class Timeline:
-    """Scheduled hits, thread-safe, in time order."""
+    """Scheduled hits, thread-safe, in time order.
+
+    Two lists: the hits clients asked for, capped at MAX_PENDING, and the built-in pattern's,
+    which are not capped (the pattern adds at most one a tick, forgotten a second after its
+    time), so the pattern is never refused however full the clients made the schedule.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._targets: list[Target] = []
+        self._asked: list[Target] = []
+        self._generated: list[Target] = []
 
-    def add(self, target: Target) -> None:
-        """Schedule a hit; raises ValueError when too many are pending."""
+    def schedule(self, targets: list[Target]) -> None:
+        """Schedule a client's batch of hits, all or nothing; TimelineFull when it does not fit."""
         with self._lock:
-            if len(self._targets) >= MAX_PENDING:
-                raise ValueError(f"{MAX_PENDING} hits are already scheduled")
-            bisect.insort(self._targets, target)
+            free = MAX_PENDING - len(self._asked)
+            if len(targets) > free:
+                raise TimelineFull(
+                    f"the schedule is full: {len(self._asked)} hits pending, room for {free}, "
+                    f"{len(targets)} asked; nothing of this command was scheduled"
+                )
+            for t in targets:
+                bisect.insort(self._asked, t)
+
+    def add_generated(self, target: Target) -> None:
+        """Schedule a hit of the built-in pattern: never refused."""
+        with self._lock:
+            bisect.insort(self._generated, target)
 
     def clear(self) -> None:
         with self._lock:
-            self._targets.clear()
+            self._asked.clear()
+            self._generated.clear()
 
     def pending(self, after: float) -> list[Target]:
-        """Hits at or after `after`."""
+        """Hits at or after `after`, in time order."""
         with self._lock:
-            i = bisect.bisect_left(self._targets, Target(after, -np.inf))
-            return list(self._targets[i:])
+            return sorted(t for ts in (self._asked, self._generated) for t in ts[_first(ts, after) :])
 
     def horizon(self, now: float, period: float, steps: int) -> np.ndarray:
         """o_target for the ticks now + i * period, i = 1..steps (0 where nothing is asked)."""
         out = np.zeros(steps)
         lo, hi = now + 0.5 * period, now + (steps + 0.5) * period
         with self._lock:
-            i = bisect.bisect_left(self._targets, Target(lo, -np.inf))
-            for t in self._targets[i:]:
-                if t.time >= hi:
-                    break
-                k = round((t.time - now) / period) - 1
-                out[k] = max(out[k], t.volume)
+            for ts in (self._asked, self._generated):
+                for t in ts[_first(ts, lo) :]:
+                    if t.time >= hi:
+                        break
+                    k = round((t.time - now) / period) - 1
+                    out[k] = max(out[k], t.volume)
         return out
 
     def forget_before(self, t: float) -> None:
         """Drop hits older than t (they are history)."""
         with self._lock:
-            i = bisect.bisect_left(self._targets, Target(t, -np.inf))
-            del self._targets[:i]
+            for ts in (self._asked, self._generated):
+                del ts[: _first(ts, t)]
+
+
+def _first(targets: list[Target], t: float) -> int:
+    """Index of the first target at or after time t."""
+    return bisect.bisect_left(targets, Target(t, -np.inf))
 
 
 def next_horizon(timeline: Timeline, pattern: Pattern, k: int, t: float, period: float, steps: int) -> np.ndarray:
     """Tick k at time t: add the pattern's hit `steps` ahead (as the paper decides it), then the horizon."""
     ahead = pattern.next(k + steps)
     if ahead > 0:
-        timeline.add(Target(t + steps * period, ahead))
+        timeline.add_generated(Target(t + steps * period, ahead))
     timeline.forget_before(t - 1.0)
     return timeline.horizon(t, period, steps)
 

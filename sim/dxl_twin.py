@@ -222,6 +222,7 @@ class DxlBusTwin:
     """Servos on one pseudo-terminal, served by one thread; the world's motors behind them."""
 
     def __init__(self, ids: tuple[int, ...] = (1, 2), stall_torque: float = 3.0) -> None:
+        check_ids(ids)
         self.servos = [ServoTwin(i, stall_torque=stall_torque) for i in ids]
         self.faults = Faults()
         self.lock = threading.RLock()
@@ -406,6 +407,18 @@ class DxlBusTwin:
             self._reply(s, 0, b"", p.FACTORY_RESET, reply_id=keep["id"])
 
 
+def check_ids(ids: tuple[int, ...] | list[int]) -> None:
+    """Servo IDs a bus can hold: at least one, distinct, each 0..252 (253.. are reserved)."""
+    if not ids:
+        raise ValueError("no servo IDs given")
+    bad = sorted({i for i in ids if not 0 <= i <= 252})
+    if bad:
+        raise ValueError(f"servo IDs must be 0..252, got {', '.join(map(str, bad))}")
+    twice = sorted({i for i in ids if list(ids).count(i) > 1})
+    if twice:
+        raise ValueError(f"servo IDs must be distinct, {', '.join(map(str, twice))} given twice")
+
+
 def _listed_ids(pk: p.Packet) -> list[int]:
     if pk.instruction == p.SYNC_READ:
         return list(pk.params[4:])
@@ -466,12 +479,28 @@ class BusPhysics:
                 time.sleep(-lag)
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments give one line on stderr and exit 2 (no usage block)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m sim.dxl_twin`: serve the bus on a pty with the world in real time."""
-    ap = argparse.ArgumentParser(prog="python -m sim.dxl_twin", description=__doc__.split("\n")[0])
-    ap.add_argument("--ids", type=int, nargs="+", default=[1, 2], help="servo IDs (default 1 2)")
+    ap = _Parser(prog="python -m sim.dxl_twin", description=__doc__.split("\n")[0])
+    ap.add_argument(
+        "--ids", type=int, nargs="+", default=[1, 2], help=f"servo IDs, {len(MOTORS)} or more (default 1 2)"
+    )
     ap.add_argument("--seed", type=int, default=0, help="world seed")
     args = ap.parse_args(argv)
+    try:
+        check_ids(args.ids)
+    except ValueError as exc:
+        ap.error(f"--ids: {exc}")
+    if len(args.ids) < len(MOTORS):
+        # The world's joints are each driven by one servo: a bus with fewer would leave one limp.
+        ap.error(f"--ids: the world has {len(MOTORS)} motors ({', '.join(MOTORS)}), so give {len(MOTORS)} or more IDs")
     servo = ServoParams()
     # On its own the bus may use the servos' full torque (position moves); dtxd clamps to 0.3 N m.
     world = World(WorldParams(torque_limit=servo.stall_torque), seed=args.seed)

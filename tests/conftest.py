@@ -22,6 +22,15 @@ from dtxd.perception.task import calibrate
 from sim.world import World
 
 
+@pytest.fixture(scope="session", autouse=True)
+def private_state_dir(tmp_path_factory) -> Path:
+    """Daemons started by the tests (in process or as children) keep their e-stop in a folder of the session's."""
+    path = tmp_path_factory.mktemp("state")
+    os.environ.pop("STATE_DIRECTORY", None)
+    os.environ["XDG_STATE_HOME"] = str(path)
+    return path / "dtxd"
+
+
 @pytest.fixture
 def world():
     w = World(seed=0)

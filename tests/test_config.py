@@ -90,3 +90,45 @@ def test_the_shipped_config_names_every_key() -> None:
         assert f"[{section.name}]" in text
         for key in dataclasses.fields(getattr(Config(), section.name)):
             assert f"\n{key.name} =" in text or f"# {key.name} =" in text, f"{section.name}.{key.name}"
+
+
+@pytest.mark.parametrize(
+    ("text", "named"),
+    [
+        ("[xm430]\ntorque_limit = inf\n", "xm430.torque_limit: must be a finite number"),
+        ("[xm430]\ntorque_limit = nan\n", "xm430.torque_limit: must be a finite number"),
+        ("[xm430]\ntorque_limit = 5.0\n", "xm430.torque_limit: must be in [0.01, 1] N m, got 5"),
+        ("[xm430]\ntorque_limit = 1.0\n[control]\nu_max = 3.0\n", "control.u_max: must be in [-1, 1] N m, got 3"),
+        ("[control]\nu_max = 0.5\n", "control.u_max = 0.5 N m is beyond xm430.torque_limit = 0.3 N m"),
+        ("[babble]\nu_min = -0.5\n", "babble.u_min = -0.5 N m is beyond xm430.torque_limit = 0.3 N m"),
+        ("[daemon]\nstale_frame = 1e9\n", "daemon.stale_frame: must be in [0.01, 1] s, got 1e+09"),
+        ("[collect]\nrate = 1e6\n", "collect.rate: must be in [1, 100] Hz, got 1e+06"),
+        ("[babble]\ntheta_max = [0.6, inf]\n", "babble.theta_max[1]: must be a finite number"),
+        ("[babble]\ntheta_min = [0.7, -1.5]\n", "babble.theta_min (0.7, -1.5) must be below babble.theta_max"),
+        ("[image]\nfarneback = [1.5, 2, 9, 3, 5, 1.1]\n", "image.farneback[0]: must be in [0.1, 0.9]"),
+    ],
+)
+def test_unsafe_or_non_finite_limits_are_refused_naming_the_key(tmp_path: Path, text: str, named: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load(_write(tmp_path, text))
+    assert named in str(err.value)
+    assert str(tmp_path) in str(err.value)
+
+
+def test_every_float_key_has_a_documented_range() -> None:
+    import dataclasses
+    import typing
+
+    from dtxd.config import RANGES
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    cfg = Config()
+    for section in dataclasses.fields(Config):
+        value = getattr(cfg, section.name)
+        hints = typing.get_type_hints(type(value))
+        for f in dataclasses.fields(value):
+            if float in typing.get_args(hints[f.name]) or hints[f.name] is float:
+                key = f"{section.name}.{f.name}"
+                keys = [k for k in RANGES if k == key or k.startswith(f"{key}[")]
+                assert keys, f"{key} has no range"
+                assert all(f"`{k}`" in readme for k in keys), f"{key}'s range is not in the README"

@@ -5,17 +5,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dtxd.safety import Safety, SafetyConfig
-from dtxd.timeline import Constant, Random, Target, Timeline, make_pattern, next_horizon
+from drivers.xm430 import TORQUE_CEILING
+from dtxd.safety import EstopLatch, Safety, SafetyConfig, excursion
+from dtxd.timeline import (
+    MAX_PENDING,
+    Constant,
+    Random,
+    Target,
+    Timeline,
+    TimelineFull,
+    make_pattern,
+    next_horizon,
+)
 
 PERIOD = 1 / 15
 
 
 def test_the_horizon_puts_each_hit_on_its_nearest_tick() -> None:
     tl = Timeline()
-    tl.add(Target(10.0 + 3 * PERIOD + 0.01, 1.5))  # nearest to tick 3
-    tl.add(Target(10.0 + 9 * PERIOD, 0.7))  # beyond a horizon of 8
-    tl.add(Target(9.0, 2.0))  # in the past
+    tl.schedule([Target(10.0 + 3 * PERIOD + 0.01, 1.5)])  # nearest to tick 3
+    tl.schedule([Target(10.0 + 9 * PERIOD, 0.7)])  # beyond a horizon of 8
+    tl.schedule([Target(9.0, 2.0)])  # in the past
     np.testing.assert_allclose(tl.horizon(10.0, PERIOD, 8), [0, 0, 1.5, 0, 0, 0, 0, 0])
     np.testing.assert_allclose(tl.horizon(10.0 + PERIOD, PERIOD, 8), [0, 1.5, 0, 0, 0, 0, 0, 0.7])
 
@@ -23,7 +33,7 @@ def test_the_horizon_puts_each_hit_on_its_nearest_tick() -> None:
 def test_old_hits_are_forgotten_and_pending_ones_listed() -> None:
     tl = Timeline()
     for t in (1.0, 2.0, 3.0):
-        tl.add(Target(t, 1.0))
+        tl.schedule([Target(t, 1.0)])
     tl.forget_before(1.5)
     assert [t.time for t in tl.pending(0.0)] == [2.0, 3.0]
     assert [t.time for t in tl.pending(2.5)] == [3.0]
@@ -64,17 +74,70 @@ def test_patterns_are_named() -> None:
 
 def test_safety_clamps_and_pushes_back_past_the_soft_limits() -> None:
     s = Safety(SafetyConfig())
-    inside = np.array([0.0, 0.0])
-    np.testing.assert_allclose(s.filter(np.array([0.5, -0.2]), inside), [0.3, -0.2])
+    inside, still = np.array([0.0, 0.0]), np.zeros(2)
+    np.testing.assert_allclose(s.filter(np.array([0.5, -0.2]), inside, still), [0.3, -0.2])
     past = np.array([0.7, -1.6])  # shoulder past theta_max, elbow past theta_min
-    np.testing.assert_allclose(s.filter(np.array([0.2, -0.3]), past), [-0.1, 0.1])
-    np.testing.assert_allclose(s.filter(np.array([-0.3, 0.3]), past), [-0.3, 0.3])  # already inward
-    np.testing.assert_allclose(s.filter(np.array([np.nan, 0.1]), inside), [0.0, 0.1])
+    np.testing.assert_allclose(s.filter(np.array([0.2, -0.3]), past, still), [-0.1, 0.1])
+    np.testing.assert_allclose(s.filter(np.array([-0.3, 0.3]), past, still), [-0.3, 0.3])  # already inward
+    np.testing.assert_allclose(s.filter(np.array([np.nan, 0.1]), inside, still), [0.0, 0.1])
+
+
+def test_a_fast_arm_is_braked_before_its_soft_limit_and_a_slow_one_is_not() -> None:
+    s = Safety(SafetyConfig())
+    near = np.array([0.3, 0.0])  # 0.3 rad inside the shoulder's upper limit
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([0.5, 0.0])), [0.2, 0.1])
+    # At 4 rad/s it cannot stop in 0.3 rad: the whole arm brakes against its motion.
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([4.0, -1.0])), [-0.3, 0.3])
+    assert s.braked == 1
+    # Heading away from the limit is never braked.
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([-4.0, 0.0])), [0.2, 0.1])
+
+
+def test_the_brake_keeps_full_torque_pushes_within_a_tenth_of_a_radian_of_the_soft_limits(world) -> None:
+    # The worst case for the brake: full torque, in random directions held 1.3 s each, for 60 s.
+    cfg, rng = SafetyConfig(), np.random.default_rng(0)
+    s, worst = Safety(cfg), 0.0
+    for k in range(900):
+        if k % 20 == 0:
+            u = rng.choice([-0.3, 0.3], 2)
+        js = world.joint_state()
+        worst = max(worst, excursion(js.angle, cfg))
+        world.step(s.filter(u, js.angle, js.velocity))
+    assert worst <= 0.1
+    assert s.braked > 0
+
+
+def test_no_configuration_commands_more_than_the_hard_ceiling() -> None:
+    with pytest.raises(ValueError, match="torque_limit"):
+        SafetyConfig(torque_limit=TORQUE_CEILING * 1.5)
+    with pytest.raises(ValueError, match="torque_limit"):
+        SafetyConfig(torque_limit=float("nan"))
 
 
 def test_the_estop_holds_zero_torque_until_cleared() -> None:
     s = Safety()
     s.estopped = True
-    np.testing.assert_allclose(s.filter(np.array([0.3, 0.3]), np.zeros(2)), 0.0)
+    np.testing.assert_allclose(s.filter(np.array([0.3, 0.3]), np.zeros(2), np.zeros(2)), 0.0)
     s.estopped = False
-    np.testing.assert_allclose(s.filter(np.array([0.3, 0.3]), np.zeros(2)), 0.3)
+    np.testing.assert_allclose(s.filter(np.array([0.3, 0.3]), np.zeros(2), np.zeros(2)), 0.3)
+
+
+def test_the_estop_survives_a_new_latch_on_its_file_and_only_a_clear_releases_it(tmp_path) -> None:
+    path = tmp_path / "state" / "estop-sim.json"
+    EstopLatch(path).set(True)
+    assert EstopLatch(path).engaged  # a restarted daemon reads it back
+    EstopLatch(path).set(False)
+    assert not EstopLatch(path).engaged
+    path.write_text("{garbage")
+    assert EstopLatch(path).engaged  # unreadable: held engaged, never released by accident
+
+
+def test_a_full_schedule_refuses_a_whole_batch_and_the_pattern_still_adds_its_hits() -> None:
+    tl, gen = Timeline(), Constant(rate=15.0)
+    tl.schedule([Target(1000.0 + i, 1.0) for i in range(MAX_PENDING - 10)])
+    with pytest.raises(TimelineFull, match="nothing of this command was scheduled"):
+        tl.schedule([Target(50.0 + i, 1.0) for i in range(64)])
+    assert len(tl.pending(0.0)) == MAX_PENDING - 10  # all or nothing
+    tl.schedule([Target(60.0 + i, 1.0) for i in range(10)])
+    horizons = [next_horizon(tl, gen, k, 100.0 + k * PERIOD, PERIOD, 8) for k in range(30)]
+    assert horizons[29][0] == 1.0  # the pattern's hit at step 30, scheduled into a full timeline

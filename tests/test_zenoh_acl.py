@@ -1,42 +1,96 @@
-"""The README's locked-down Zenoh config (systemd/zenoh-locked.json5) does what it says, on loopback."""
+"""The README's locked-down Zenoh config (systemd/zenoh-locked.json5) does what it says, on loopback.
+
+The daemon's side is a real Bridge opened with the shipped file (only the user file's path
+swapped for the test's); the others are client sessions with their own user and password.
+"""
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import json
+import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from dtxd.bridge import ZenohConfig, session_config
+from dtxd.bridge import Bridge, ZenohConfig, dumps, session_config
+from dtxd.commands import parse_pattern, parse_target
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
-PORT = 7463
-USERS = {"operator": "op-secret", "viewer": "view-secret"}
+USERS = {"operator": "op-secret", "viewer": "view-secret", "dtxd": "daemon-secret"}
+TELEMETRY = ("state", "control", "event/hit", "error")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(cond: Callable[[], bool], seconds: float = 5.0) -> bool:
+    deadline = time.monotonic() + seconds
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def _on_loop(loop: asyncio.AbstractEventLoop, fn: Callable) -> None:
+    done: concurrent.futures.Future = concurrent.futures.Future()
+
+    def run() -> None:
+        try:
+            done.set_result(fn())
+        except BaseException as exc:  # handed to the caller
+            done.set_exception(exc)
+
+    loop.call_soon_threadsafe(run)
+    done.result(10)
 
 
 @pytest.fixture
 def daemon_side(tmp_path: Path):
-    """A session with the shipped config, as the daemon opens it, serving cmd/target and telemetry."""
+    """A Bridge for robot "sim" with the shipped config, as the daemon opens it, publishing state."""
     users = tmp_path / "users.txt"
     users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
     conf = tmp_path / "zenoh.json5"
     conf.write_text(LOCKED.read_text().replace("/etc/dtxd/zenoh-users.txt", str(users)))
-    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT}",), config_file=str(conf))
-    received: list[bytes] = []
-    with zenoh.open(session_config(cfg)) as s:
-        s.declare_subscriber("dtxd/sim/cmd/target", lambda sample: received.append(sample.payload.to_bytes()))
-        pub = s.declare_publisher("dtxd/sim/state")
-        stop = threading.Event()
-        ticker = threading.Thread(target=lambda: [pub.put(b"{}") for _ in iter(lambda: stop.wait(0.05), True)])
-        ticker.start()
-        try:
-            yield cfg, received
-        finally:
-            stop.set()
-            ticker.join()
+    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), config_file=str(conf))
+    received: list[object] = []
+
+    def target(payload: bytes) -> dict:
+        received.extend(parse_target(payload))
+        return {"scheduled": len(received)}
+
+    def pattern(payload: bytes) -> dict:
+        received.append(cmd := parse_pattern(payload))
+        return {"pattern": cmd.pattern}
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, name="bridge-loop", daemon=True)
+    thread.start()
+    bridge = Bridge(cfg, "sim", loop, {"cmd/target": target, "cmd/pattern": pattern}, lambda: {"robot": "sim"})
+    _on_loop(loop, bridge.open)
+    stop = threading.Event()
+    ticker = threading.Thread(
+        target=lambda: [bridge.publish("state", {"tick": 0}) for _ in iter(lambda: stop.wait(0.05), True)]
+    )
+    ticker.start()
+    try:
+        yield cfg, received, bridge
+    finally:
+        stop.set()
+        ticker.join()
+        _on_loop(loop, bridge.close)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5)
+        loop.close()
 
 
 def _client(cfg: ZenohConfig, user: str, password: str) -> zenoh.Session:
@@ -57,17 +111,76 @@ def _put_and_watch(session: zenoh.Session, payload: bytes) -> int:
 
 
 def test_only_the_operator_puts_commands_and_everyone_reads_telemetry(daemon_side) -> None:
-    cfg, received = daemon_side
+    cfg, received, bridge = daemon_side
     with _client(cfg, "viewer", USERS["viewer"]) as viewer:
-        assert _put_and_watch(viewer, b'{"volume": 1, "in": 1}') > 5  # telemetry flows to a viewer
-    assert received == []  # its put was dropped by the ACL
+        assert _put_and_watch(viewer, b'{"v": 1, "volume": 1, "in": 1}') > 5  # telemetry flows to a viewer
+    assert received == [] and bridge.rejected == 0  # its put was dropped by the ACL
     with _client(cfg, "operator", USERS["operator"]) as operator:
-        assert _put_and_watch(operator, b'{"volume": 2, "in": 1}') > 5
-    assert received == [b'{"volume": 2, "in": 1}']
+        assert _put_and_watch(operator, b'{"v": 1, "volume": 2, "in": 1}') > 5
+        assert _wait(lambda: len(received) == 1)
+        assert received[0].volume == 2.0
+        # ... and gets commands, with the daemon's reply.
+        (reply,) = list(operator.get("dtxd/sim/cmd/pattern", payload=dumps({"pattern": "off"}), timeout=3.0))
+        assert json.loads(reply.ok.payload.to_bytes()) == {"v": 1, "ok": True, "pattern": "off"}
+        # Everyone may read the status.
+        (reply,) = list(operator.get("dtxd/sim/status", timeout=3.0))
+        assert json.loads(reply.ok.payload.to_bytes())["robot"] == "sim"
+
+
+def _impostor(session: zenoh.Session) -> list[object]:
+    """Everything a client may try, to pose as a daemon: fake telemetry, a token, a status queryable."""
+    for name in TELEMETRY:
+        session.put(f"dtxd/sim/{name}", b'{"v": 1, "fake": true}')
+    token = session.liveliness().declare_token("dtxd/fake/alive")
+    status = session.declare_queryable("dtxd/fake/status", lambda q: q.reply(q.key_expr, b'{"v": 1, "fake": true}'))
+    time.sleep(0.5)
+    for name in TELEMETRY:
+        session.put(f"dtxd/sim/{name}", b'{"v": 1, "fake": true}')
+    return [token, status]
+
+
+def _seen_by_another_client(cfg: ZenohConfig, act: Callable[[], object]) -> tuple[list[bytes], list[str], list[str]]:
+    """What a second viewer sees while `act` runs: the fake payloads, the daemons alive, the status replies."""
+    fakes: list[bytes] = []
+    with _client(cfg, "viewer", USERS["viewer"]) as watcher:
+
+        def keep(sample: zenoh.Sample) -> None:
+            if b"fake" in sample.payload.to_bytes():
+                fakes.append(sample.payload.to_bytes())
+
+        for name in TELEMETRY:  # key by key: the ACL lets no one subscribe to more (dtxd/** is denied)
+            watcher.declare_subscriber(f"dtxd/sim/{name}", keep)
+        time.sleep(0.5)
+        held = act()
+        time.sleep(0.5)
+        alive = sorted(str(r.ok.key_expr) for r in watcher.liveliness().get("dtxd/*/alive", timeout=2.0) if r.ok)
+        status = sorted(str(r.ok.key_expr) for r in watcher.get("dtxd/*/status", timeout=2.0) if r.ok)
+        del held
+    return fakes, alive, status
+
+
+def test_a_viewer_cannot_publish_telemetry_nor_pose_as_a_daemon(daemon_side) -> None:
+    cfg, received, bridge = daemon_side
+    with _client(cfg, "viewer", USERS["viewer"]) as viewer:
+        fakes, alive, status = _seen_by_another_client(cfg, lambda: _impostor(viewer))
+    assert fakes == []  # every put dropped by the ACL
+    assert alive == ["dtxd/sim/alive"]  # its token was not declared
+    assert status == ["dtxd/sim/status"]  # nor its queryable
+    assert received == [] and bridge.rejected == 0
+
+
+def test_the_daemons_user_may_publish_telemetry_and_declare_liveliness(daemon_side) -> None:
+    """The rule that denies viewers is not a deny-all: user dtxd (a daemon joining this one) may."""
+    cfg, _, _ = daemon_side
+    with _client(cfg, "dtxd", USERS["dtxd"]) as daemon:
+        fakes, alive, status = _seen_by_another_client(cfg, lambda: _impostor(daemon))
+    assert len(fakes) >= len(TELEMETRY)
+    assert alive == ["dtxd/fake/alive", "dtxd/sim/alive"]
+    assert status == ["dtxd/fake/status", "dtxd/sim/status"]
 
 
 def test_a_client_with_a_wrong_password_cannot_connect(daemon_side) -> None:
-    cfg, _ = daemon_side
+    cfg, _, _ = daemon_side
     with pytest.raises(zenoh.ZError):
         _client(cfg, "operator", "guess")
 

@@ -6,6 +6,7 @@ import hashlib
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from dtxd.dtxnet.data import Normalisation
@@ -61,6 +62,21 @@ def file_hash(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def _check_finite(path: Path, state_dict: object) -> None:
+    """Refuse NaN or infinite weights: a model with them predicts NaN, and NaN commands nothing."""
+    if not isinstance(state_dict, dict):
+        raise CheckpointError(f"{path}: state_dict is not a mapping of parameter names to tensors")
+    for name, value in state_dict.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            bad = ~torch.isfinite(value)
+            if bad.any():
+                first = value.flatten()[bad.flatten()][0].item()
+                raise CheckpointError(
+                    f"{path}: parameter {name} holds non-finite weights ({int(bad.sum())} of {value.numel()}, "
+                    f"e.g. {first}); the checkpoint is damaged or its training diverged"
+                )
+
+
 class Checkpoint:
     """A loaded checkpoint: the model in eval mode, its normalisation and calibrations."""
 
@@ -80,14 +96,23 @@ class Checkpoint:
         if missing:
             raise CheckpointError(f"{self.path} lacks {', '.join(missing)}")
         self.data = data
+        _check_finite(self.path, data["state_dict"])
         try:
             self.model = DTXNet(DTXNetConfig(**data["model_config"]))
             self.model.load_state_dict(data["state_dict"])
         except (TypeError, ValueError, RuntimeError) as exc:
             raise CheckpointError(f"{self.path}: the weights do not fit the model it names: {exc}") from exc
         self.model.eval()
-        self.normalisation = Normalisation.from_dict(data["normalisation"])
-        self.calibration = SoundCalibration(**data["calibration"])
+        try:
+            self.normalisation = Normalisation.from_dict(data["normalisation"])
+            self.calibration = SoundCalibration(**data["calibration"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"{self.path}: bad normalisation or calibration: {exc}") from exc
+        norm = self.normalisation
+        if norm.mean.shape != norm.std.shape or not (np.isfinite(norm.mean).all() and np.isfinite(norm.std).all()):
+            raise CheckpointError(f"{self.path}: the joint normalisation is not finite: {data['normalisation']}")
+        if not (norm.std > 0).all():
+            raise CheckpointError(f"{self.path}: the joint normalisation has a std <= 0: {data['normalisation']}")
         image = data.get("image_config", {})
         self.image_config = ImageConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in image.items()})
         self.train_config = TrainConfig(**data["train_config"])

@@ -8,6 +8,9 @@ d. L_control = L_o between the target sequence and the predicted o(1..T_control)
 e. For the best candidate, g = dL_control/du by backpropagation through time (eq. opt):
    u - gamma g / |g| for N2 values of gamma splitting [0, gamma_max]; roll out, keep the best.
 f. Send u_opt(i=1): u_opt(i=0) is already being applied while this period computes.
+
+A non-finite input, prediction, loss, gradient or command is never passed on: `step` raises
+NonFiniteError naming it (the caller stops controlling), so NaN never reaches the servos.
 """
 
 from __future__ import annotations
@@ -53,6 +56,21 @@ class ControlStep:
     refined: np.ndarray  # (N2, T, motors): step e's minibatch, one per gamma
 
 
+class NonFiniteError(RuntimeError):
+    """A period met a NaN or an infinity; the message names where (input, prediction, loss, command)."""
+
+
+def _require_finite(what: str, x: np.ndarray | torch.Tensor) -> None:
+    """Raise NonFiniteError naming `what` unless every value of x is finite."""
+    values = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=float)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        raise NonFiniteError(
+            f"non-finite {what}: {int(bad.sum())} of {values.size} values (e.g. {values[bad].flat[0]}); "
+            "no command was computed"
+        )
+
+
 class DTXNetController:
     """Optimises the command sequence of one DTXNET, period after period."""
 
@@ -73,11 +91,16 @@ class DTXNetController:
 
     def _h0(self, joints: np.ndarray | None, image: np.ndarray | None) -> torch.Tensor:
         m = self.model.config
-        j = None
+        j = im = None
         if m.uses_joints:
+            _require_finite("joints input", joints)
             j = torch.as_tensor(self.checkpoint.normalisation.apply(np.asarray(joints)), dtype=torch.float32)[None]
-        im = torch.as_tensor(image, dtype=torch.float32)[None] if m.uses_image else None
-        return self.model.init_state(j, im)
+        if m.uses_image:
+            _require_finite("image input", image)
+            im = torch.as_tensor(image, dtype=torch.float32)[None]
+        h0 = self.model.init_state(j, im)
+        _require_finite("initial state h(0) of DTXNET", h0)
+        return h0
 
     def _losses(self, h0: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         o = self.model.rollout(h0.expand(len(u), -1), u).o[..., 0]  # (batch, T)
@@ -89,21 +112,28 @@ class DTXNetController:
         goal = torch.as_tensor(np.asarray(target, dtype=np.float32))
         if goal.shape != (c.T_control,):
             raise ValueError(f"target must have T_control = {c.T_control} values, got shape {tuple(goal.shape)}")
+        _require_finite("target", goal)
         with torch.no_grad():
             h0 = self._h0(joints, image)  # (a)
         shifted = torch.cat([self._previous[1:], self._previous[-1:]])  # (b)
         candidates = torch.cat([shifted[None], self._constants]).requires_grad_(True)
-        losses, _ = self._losses(h0, candidates, goal)  # (c), (d)
+        losses, o = self._losses(h0, candidates, goal)  # (c), (d)
+        _require_finite("prediction o of DTXNET (candidates)", o)
+        _require_finite("loss L_control (candidates)", losses)
         best = int(torch.argmin(losses))
         (g,) = torch.autograd.grad(losses[best], candidates)  # (e) BPTT
         g = g[best]
+        _require_finite("gradient dL_control/du", g)
         norm = g.norm()
         u_best = candidates[best].detach()
-        direction = g / norm if norm > 0 else torch.zeros_like(g)
+        direction = g / norm if torch.isfinite(norm) and norm > 0 else torch.zeros_like(g)
         with torch.no_grad():
             refined = (u_best[None] - self._gammas * direction[None]).clamp(c.u_min, c.u_max)
             r_losses, r_o = self._losses(h0, refined, goal)
+        _require_finite("prediction o of DTXNET (refined)", r_o)
+        _require_finite("loss L_control (refined)", r_losses)
         k = int(torch.argmin(r_losses))
+        _require_finite("command u_opt", refined[k])
         self._previous = refined[k]
         return ControlStep(
             u_send=refined[k, 1].numpy().copy(),  # (f)
