@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = _parser().parse_args(argv)
     from drivers.base import DriverError
+    from dtxd.bridge import BridgeError
     from dtxd.client import ClientError
     from dtxd.config import ConfigError
     from dtxd.dataset import DatasetError
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return _dispatch(args)
-    except (ConfigError, DatasetError, CheckpointError, DriverError, ClientError, ValueError) as exc:
+    except (ConfigError, DatasetError, CheckpointError, DriverError, ClientError, BridgeError, ValueError) as exc:
         print(f"dtxd: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -8,14 +8,17 @@ default), so nothing is needed but a running dtxd. Commands use `get`, so the da
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
+from collections import deque
 
 import zenoh
 
 from dtxd.bridge import BridgeError, ZenohConfig, dumps, session_config
 
 TIMEOUT = 3.0  # s to wait for the daemon's reply
+WATCHED = ("control", "event/hit", "error")  # the keys `watch` shows, a line each
 
 
 class ClientError(RuntimeError):
@@ -69,13 +72,15 @@ def watch(cfg: ZenohConfig, robot: str | None, out=None, seconds: float | None =
         alive = s.liveliness().declare_subscriber(f"{prefix}/alive", zenoh.handlers.FifoChannel(16))
         if not any(r.ok is not None for r in s.liveliness().get(f"{prefix}/alive", timeout=TIMEOUT)):
             raise ClientError(f"no daemon {prefix} alive")
-        sub = s.declare_subscriber(f"{prefix}/**", zenoh.handlers.RingChannel(256))
+        # Key by key, the ones it shows: a locked config (ACL) lets a viewer subscribe to no more.
+        samples: deque[tuple[str, bytes]] = deque(maxlen=256)  # the newest, if it falls behind
+        for key in WATCHED:
+            s.declare_subscriber(f"{prefix}/{key}", lambda smp, key=key: samples.append((key, smp.payload.to_bytes())))
         end = time.monotonic() + seconds if seconds else None
         print(f"watching {prefix} (Ctrl-C to stop)", file=out, flush=True)
         while end is None or time.monotonic() < end:
-            sample = sub.try_recv()
-            if sample is not None:
-                line = _line(str(sample.key_expr).removeprefix(f"{prefix}/"), sample.payload.to_bytes())
+            if samples:
+                line = _line(*samples.popleft())
                 if line is not None:
                     print(line, file=out, flush=True)
                 continue
@@ -88,17 +93,17 @@ def watch(cfg: ZenohConfig, robot: str | None, out=None, seconds: float | None =
 
 
 def _line(key: str, payload: bytes) -> str | None:
-    """The line for a sample on `key`; None for a key it does not show (state, cmd/...) or a payload it cannot read."""
+    """The line for a sample on `key`; None for a payload it cannot read."""
     try:
         doc = json.loads(payload)
-        if key == "control":
-            target = max(doc["target"]) if doc["target"] else 0.0
-            predicted = max(doc["predicted"]) if doc.get("predicted") else float("nan")
-            cmd = ", ".join(f"{u:+.2f}" for u in doc["command"])
+        if key == "control":  # a null (no value: NaN on the daemon's side) shows as nan
+            target = max(_values(doc["target"]), default=0.0)
+            predicted = max(_values(doc.get("predicted") or []), default=math.nan)
+            cmd = ", ".join(f"{_num(u):+.2f}" for u in doc["command"])
             return (
                 f"tick {doc['tick']:6d} {doc['mode']:5s} target(max) {target:4.2f} predicted(max) {predicted:5.2f}"
-                f" measured {doc['measured']:5.2f}  u [{cmd}] N m  compute {doc['compute_ms']:5.1f} ms"
-                f"  slack {doc['slack_ms']:6.1f} ms  overruns {doc['overruns']}"
+                f" measured {_num(doc['measured']):5.2f}  u [{cmd}] N m  compute {_num(doc['compute_ms']):5.1f} ms"
+                f"  slack {_num(doc['slack_ms']):6.1f} ms  overruns {doc['overruns']}"
             )
         if key == "event/hit":
             return f"HIT volume {doc['volume']:.2f}"
@@ -107,3 +112,11 @@ def _line(key: str, payload: bytes) -> str | None:
     except (ValueError, KeyError, TypeError, AttributeError):
         return None
     return None
+
+
+def _num(x: float | None) -> float:
+    return math.nan if x is None else x
+
+
+def _values(xs: list) -> list[float]:
+    return [x for x in xs if x is not None]

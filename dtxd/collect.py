@@ -52,6 +52,7 @@ class Devices:
     mic: MicDriver
     cache: StateCache
     background: np.ndarray
+    twins: object | None = None  # the TwinRig under --sim (tests inject faults through it), else None
 
 
 @contextlib.contextmanager
@@ -59,7 +60,7 @@ def open_devices(cfg: Config, sim: bool, seed: int, background: np.ndarray | Non
     """Configure and activate the drivers (on the twins with `sim`); always leave them safe."""
     stack = contextlib.ExitStack()
     with stack:
-        xm430_cfg, d435_cfg, mic_cfg, device = cfg.xm430, cfg.d435, cfg.mic, None
+        xm430_cfg, d435_cfg, mic_cfg, device, rig = cfg.xm430, cfg.d435, cfg.mic, None, None
         if sim:
             from sim.rig import TwinRig
 
@@ -81,7 +82,7 @@ def open_devices(cfg: Config, sim: bool, seed: int, background: np.ndarray | Non
             driver.activate()
         if sim:
             rig.run_realtime()
-        yield Devices(bus, camera, mic, cache, background)
+        yield Devices(bus, camera, mic, cache, background, rig)
 
 
 def wait_for_sensors(dev: Devices, window: int) -> None:

@@ -49,6 +49,13 @@ def test_several_hits_in_one_command() -> None:
         (_p({"v": 1, "hits": [{"volume": 1, "in": 1}] * 65}), "at most 64"),
         (_p({"v": 1, "hits": [{"volume": 9, "in": 1}]}), "hits: 'volume'"),
         (b" " * 5000, "exceeds 4096"),
+        # Nesting: deeper than json's recursion (a RecursionError), and just past the limit.
+        (b'{"v": 1, "hits": ' + b"[" * 2000 + b"]" * 2000 + b"}", "payload nests too deeply"),
+        (b'{"v": 1, "volume": 1, "in": 1, "x": ' + b'{"a":' * 8 + b"0" + b"}" * 8 + b"}", "9 levels"),
+        (b"[" * 4000, "nests too deeply"),
+        # Brackets inside strings are text, not nesting.
+        (_p({"v": 1, "volume": 1, "in": 1, "colour": "[[[[[[[[[[{{{{{{{{{{"}), "unknown field"),
+        (_p({"v": 1, "volume": 1, "in": 1, "c": '\\"[[[[[[[[[['}), "unknown field"),
     ],
 )
 def test_bad_targets_are_refused_with_the_reason(payload: bytes, named: str) -> None:
@@ -70,3 +77,9 @@ def test_estop_needs_a_boolean() -> None:
     assert not parse_estop(_p({"v": 1, "estop": False})).engage
     with pytest.raises(CommandError, match="true or false"):
         parse_estop(_p({"v": 1, "estop": "yes"}))
+
+
+def test_a_payload_at_the_nesting_limit_is_read() -> None:
+    """8 levels of objects and arrays (commands.MAX_DEPTH) are fine; the hits use 3."""
+    deep = b'{"v": 1, "pattern": "off", "x": ' + b"[" * 7 + b"]" * 7 + b"}"
+    assert parse_pattern(deep).pattern == "off"

@@ -255,7 +255,7 @@ def test_collect_stops_cleanly_on_a_signal(tmp_path: Path, sig: signal.Signals) 
                 proc.wait()
         log.seek(0)
         stderr = log.read()
-    assert proc.returncode == 0, stderr[-3000:]
+    assert proc.returncode == 0, f"rc {proc.returncode}: {stderr[-3000:]}"
     assert stdout.strip() == str(out)
     assert "torque off" in stderr and f"{sig.name} received" in stderr, stderr[-3000:]
     run = open_run(out)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import io
 import json
 import socket
 import threading
@@ -19,6 +20,7 @@ import pytest
 import zenoh
 
 from dtxd.bridge import Bridge, ZenohConfig, dumps, session_config
+from dtxd.client import watch
 from dtxd.commands import parse_pattern, parse_target
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
@@ -54,6 +56,18 @@ def _on_loop(loop: asyncio.AbstractEventLoop, fn: Callable) -> None:
     done.result(10)
 
 
+def _tick(bridge: Bridge, stop: threading.Event) -> None:
+    """state and control at 20 Hz, as the daemon's control loop publishes them."""
+    k = 0
+    while not stop.wait(0.05):
+        bridge.publish("state", {"tick": k, "mode": "run", "angle": [0.0, 0.0], "o": 0.0, "band_peak": 0.0})
+        control = {"target": [0.0] * 8, "predicted": None, "measured": 0.0, "command": [0.0, 0.0]}
+        bridge.publish(
+            "control", {"tick": k, "mode": "run", **control, "compute_ms": 1.0, "slack_ms": 40.0, "overruns": 0}
+        )
+        k += 1
+
+
 @pytest.fixture
 def daemon_side(tmp_path: Path):
     """A Bridge for robot "sim" with the shipped config, as the daemon opens it, publishing state."""
@@ -78,9 +92,7 @@ def daemon_side(tmp_path: Path):
     bridge = Bridge(cfg, "sim", loop, {"cmd/target": target, "cmd/pattern": pattern}, lambda: {"robot": "sim"})
     _on_loop(loop, bridge.open)
     stop = threading.Event()
-    ticker = threading.Thread(
-        target=lambda: [bridge.publish("state", {"tick": 0}) for _ in iter(lambda: stop.wait(0.05), True)]
-    )
+    ticker = threading.Thread(target=_tick, args=(bridge, stop))
     ticker.start()
     try:
         yield cfg, received, bridge
@@ -132,7 +144,9 @@ def _impostor(session: zenoh.Session) -> list[object]:
     for name in TELEMETRY:
         session.put(f"dtxd/sim/{name}", b'{"v": 1, "fake": true}')
     token = session.liveliness().declare_token("dtxd/fake/alive")
-    status = session.declare_queryable("dtxd/fake/status", lambda q: q.reply(q.key_expr, b'{"v": 1, "fake": true}'))
+    status = session.declare_queryable(
+        "dtxd/fake/status", lambda q: q.reply("dtxd/fake/status", b'{"v": 1, "fake": true}')
+    )
     time.sleep(0.5)
     for name in TELEMETRY:
         session.put(f"dtxd/sim/{name}", b'{"v": 1, "fake": true}')
@@ -177,6 +191,17 @@ def test_the_daemons_user_may_publish_telemetry_and_declare_liveliness(daemon_si
     assert len(fakes) >= len(TELEMETRY)
     assert alive == ["dtxd/fake/alive", "dtxd/sim/alive"]
     assert status == ["dtxd/fake/status", "dtxd/sim/status"]
+
+
+def test_dtxd_watch_works_for_a_viewer(daemon_side, tmp_path: Path) -> None:
+    """The CLI's watch asks for no more than a viewer may: it finds the daemon and shows its ticks."""
+    cfg, _, _ = daemon_side
+    viewer = tmp_path / "viewer.json5"
+    viewer.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": "viewer", "password": USERS["viewer"]}}}}))
+    out = io.StringIO()
+    watch(ZenohConfig(listen=cfg.listen, config_file=str(viewer)), None, out=out, seconds=1.5)
+    assert out.getvalue().startswith("watching dtxd/sim")
+    assert out.getvalue().count("\ntick ") >= 5
 
 
 def test_a_client_with_a_wrong_password_cannot_connect(daemon_side) -> None:

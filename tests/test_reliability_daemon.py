@@ -1,0 +1,158 @@
+"""The daemon against what users and operators do to it: systemd's own command line, a crash with
+the e-stop engaged, a full schedule, a failing servo bus, and strict telemetry."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from dtxd.bridge import ZenohConfig, session_config
+from dtxd.client import request
+from dtxd.config import Config, DaemonConfig
+from dtxd.daemon import Daemon, running_in_thread
+from dtxd.timeline import MAX_PENDING
+from tests.test_daemon_process import Notifications
+
+PORT = 19447 + os.getpid() % 1000
+UNIT = Path(__file__).parents[1] / "systemd" / "dtxd.service"
+
+
+def _exec_start(config: Path) -> list[str]:
+    """The unit's ExecStart, with only the binary and the config path swapped for this checkout's, plus --sim."""
+    line = next(ln for ln in UNIT.read_text().splitlines() if ln.startswith("ExecStart="))
+    argv = shlex.split(line.removeprefix("ExecStart="))
+    assert argv[0] == "/opt/dtxd/.venv/bin/dtxd" and "/etc/dtxd/dtxd.toml" in argv
+    argv[0] = str(Path(sys.executable).with_name("dtxd"))
+    argv[argv.index("/etc/dtxd/dtxd.toml")] = str(config)
+    return [*argv, "--sim"]
+
+
+def _start(argv: list[str], notes: Notifications, log: Path, state: Path) -> subprocess.Popen:
+    env = {**os.environ, "NOTIFY_SOCKET": notes.path, "STATE_DIRECTORY": str(state)}
+    with log.open("a") as err:
+        proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    assert notes.wait_for("READY=1", 90), log.read_text()[-3000:]
+    return proc
+
+
+def test_the_units_command_line_starts_and_an_estop_survives_a_crash(small_model: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n')
+    zcfg, state, log = ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT}",)), tmp_path / "state", tmp_path / "daemon.log"
+    notes = Notifications()
+    proc = _start(_exec_start(cfg), notes, log, state)  # systemd sets STATE_DIRECTORY for StateDirectory=dtxd
+    try:
+        assert request(zcfg, "sim", "cmd/estop", {"estop": True})["estop"] is True
+        proc.send_signal(signal.SIGKILL)  # a crash; Restart=on-failure starts it again
+        proc.wait(timeout=10)
+        notes.got.clear()
+        proc = _start(_exec_start(cfg), notes, log, state)
+        time.sleep(0.5)
+        st = request(zcfg, "sim", "status", None)
+        assert st["estop"] is True and st["mode"] == "estop"
+        assert request(zcfg, "sim", "cmd/estop", {"estop": False})["estop"] is False
+        time.sleep(0.5)
+        assert request(zcfg, "sim", "status", None)["mode"] == "run"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        notes.close()
+    assert "e-stop engaged (kept in" in log.read_text()
+
+
+@pytest.fixture(scope="module")
+def daemon(small_model, tmp_path_factory):
+    cfg = dataclasses.replace(
+        Config(),
+        daemon=DaemonConfig(
+            model=str(small_model), pattern="constant", state_dir=str(tmp_path_factory.mktemp("state"))
+        ),
+        zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT + 1}",)),
+    )
+    with running_in_thread(Daemon(cfg, sim=True, seed=2)) as d:
+        yield d
+
+
+def _hits(first: float, n: int) -> bytes:
+    return json.dumps({"v": 1, "hits": [{"volume": 1.0, "in": first + 0.1 * i} for i in range(n)]}).encode()
+
+
+def _collect(zcfg: ZenohConfig, key: str, seconds: float) -> list[bytes]:
+    got: list[bytes] = []
+    with zenoh.open(session_config(zcfg, client=True)) as s:
+        sub = s.declare_subscriber(key, lambda smp: got.append(smp.payload.to_bytes()))
+        time.sleep(seconds)
+        sub.undeclare()
+    return got
+
+
+def test_a_full_schedule_refuses_whole_batches_and_the_control_task_goes_on(daemon) -> None:
+    zcfg = daemon.cfg.zenoh
+    with zenoh.open(session_config(zcfg, client=True)) as s:
+        for batch in range(MAX_PENDING // 64):
+            s.put("dtxd/sim/cmd/target", _hits(100.0 + 7 * batch, 64))
+        deadline = time.monotonic() + 20
+        while daemon.status()["pending_targets"] < (MAX_PENDING // 64) * 64 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        pending = daemon.status()["pending_targets"]
+        replies = list(s.get("dtxd/sim/cmd/target", payload=_hits(50.0, 64), timeout=3.0))
+    assert len(replies) == 1 and replies[0].err is not None
+    assert "the schedule is full" in json.loads(replies[0].err.payload.to_bytes())["error"]
+    assert daemon.status()["pending_targets"] <= pending + 1  # nothing of the batch; at most a pattern hit
+    control = [json.loads(m) for m in _collect(zcfg, "dtxd/sim/control", 2.5)]
+    assert any(max(m["target"]) == 1.0 for m in control)  # the Constant pattern still schedules its hits
+    assert daemon.mode == "run"
+
+
+def test_every_telemetry_payload_is_strict_json_with_the_schema_version(daemon) -> None:
+    def no_constants(name: str) -> None:
+        raise ValueError(f"non-finite number {name} in a payload")
+
+    got = _collect(daemon.cfg.zenoh, "dtxd/sim/**", 4.5)  # two Constant hits at least
+    docs = [json.loads(p, parse_constant=no_constants) for p in got]
+    assert docs and all(d["v"] == 1 for d in docs)
+    states = [d for d in docs if "angle" in d]
+    hits = [d for d in docs if "volume" in d]
+    assert states and all("band_peak" in d for d in states)
+    assert all("band_peak" in d for d in hits)
+
+
+def test_a_failing_servo_bus_is_published_every_tick_and_its_restart_counted(daemon) -> None:
+    zcfg, restarts = daemon.cfg.zenoh, daemon.counters["restarts"]
+    with zenoh.open(session_config(zcfg, client=True)) as s:
+        errors: list[dict] = []
+        states: list[tuple[float, dict]] = []
+        subs = [
+            s.declare_subscriber("dtxd/sim/error", lambda m: errors.append(json.loads(m.payload.to_bytes()))),
+            s.declare_subscriber(
+                "dtxd/sim/state", lambda m: states.append((time.monotonic(), json.loads(m.payload.to_bytes())))
+            ),
+        ]
+        time.sleep(0.5)
+        daemon.devices.twins.bus.faults.drop = 40  # every reply lost, then the bus answers again
+        deadline = time.monotonic() + 15
+        while daemon.counters["restarts"] == restarts and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        for sub in subs:
+            sub.undeclare()
+    in_error = [(t, d) for t, d in states if d["mode"] == "error"]
+    assert in_error, "the daemon never published mode error"
+    assert all(d["angle"] is None and "servo bus" in d["reason"] for _, d in in_error)
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(states)]
+    assert max(gaps) < 0.5  # a tick is published every period, in error mode too
+    assert any(e["source"] == daemon.devices.bus.name for e in errors)
+    assert daemon.counters["restarts"] > restarts and daemon.mode == "run"
