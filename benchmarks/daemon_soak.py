@@ -1,4 +1,4 @@
-"""A long `dtxd --sim` run at 15 Hz: overruns, deadline slack, compute and sensor-to-command latency, CPU use."""
+"""A long `dtxd --sim` run at 15 Hz: overruns, slack, compute, sensor-to-command latency, CPU use, soft limits."""
 
 from __future__ import annotations
 
@@ -16,15 +16,22 @@ MINUTES, QUICK_MINUTES = 10.0, 0.25
 
 
 def run(quick: bool = False) -> dict:
-    """The daemon on the twin with the Constant pattern and the shipped 3+, for 10 minutes."""
+    """The daemon on the twin with the Random pattern and the shipped 3+, for 10 minutes.
+
+    Random targets swing the arm the most, so they test the soft limits hardest.
+    """
     minutes = QUICK_MINUTES if quick else MINUTES
     cfg = Config()
-    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern="constant"))
+    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern="random"))
     daemon = Daemon(cfg, sim=True, seed=0)
     records: list[dict] = []
     daemon.tick_listeners.append(records.append)
     cpu0, wall0 = os.times(), time.monotonic()
-    run_daemon_for(daemon, minutes * 60.0)
+    exits = []
+    try:
+        run_daemon_for(daemon, minutes * 60.0)
+    except Exception as exc:  # the figure to report: the daemon must never end by itself
+        exits.append(repr(exc))
     cpu1, wall = os.times(), time.monotonic() - wall0
     slack = np.array([r["slack_ms"] for r in records])
     compute = np.array([r["compute_ms"] for r in records])
@@ -40,10 +47,15 @@ def run(quick: bool = False) -> dict:
         "sensor_to_command_ms_p50": float(np.median(latency)),
         "sensor_to_command_ms_p99": float(np.percentile(latency, 99)),
         "cpu_percent_of_one_core": 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall,
+        "pattern": "random",
+        "worst_soft_limit_excursion_rad": daemon.worst_excursion,
+        "commands_braked": daemon.safety.braked,
+        "daemon_exits": exits,
+        "modes": {m: sum(r["mode"] == m for r in records) for m in {r["mode"] for r in records}},
         "note": (
             "world, three twins, drivers, DTXNET and Zenoh in one process; CPU includes the twins. Sensor to"
             " command: from the capture of the camera frame a command was computed from to its write, one"
             " period later by design (u_opt(i=1))"
         ),
-        "targets": {"overruns_max": 0},
+        "targets": {"overruns_max": 0, "worst_soft_limit_excursion_rad_max": 0.1, "daemon_exits": 0},
     }
