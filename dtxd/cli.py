@@ -277,7 +277,7 @@ def _scan(args: argparse.Namespace) -> int:
         print("no serial ports found (is the U2D2 plugged in? pass --port for a pty)", file=sys.stderr)
         return 1
     print(f"scanning {', '.join(ports)} ...", file=sys.stderr)
-    results = scan(ports, tuple(args.baud) or SCAN_BAUDRATES)
+    results = scan(ports, tuple(args.baud) or SCAN_BAUDRATES, skip_unopenable=not args.port)
     for r in results:
         servos = ", ".join(f"ID {i} (model {m})" for i, m in sorted(r.servos.items()))
         print(f"{r.port} at {r.baudrate} bit/s: {servos}")

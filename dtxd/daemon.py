@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from drivers.base import Driver, DriverError, State
-from drivers.xm430 import WatchdogExpired
+from drivers.xm430 import TorqueDisabled, WatchdogExpired
 from dtxd.bridge import Bridge
 from dtxd.collect import Devices, open_devices, wait_for_sensors
 from dtxd.commands import CommandError, parse_estop, parse_pattern, parse_target
@@ -252,7 +252,7 @@ class Daemon:
                 snap = dev.cache.snapshot(t, cfg.sound.window)
                 u = self.safety.safe_command(motors)
                 if reading is None:
-                    self._set_mode("error", f"servo bus: {dev.bus.error}")
+                    self._set_mode("error", f"servo bus: {dev.bus.error or 'restarting'}")
                     self.counters["error_ticks"] += 1
                 else:
                     self.worst_excursion = max(self.worst_excursion, excursion(reading.angle, self.safety.config))
@@ -316,6 +316,9 @@ class Daemon:
             await asyncio.get_running_loop().run_in_executor(None, bus.rearm)
             return await bus.aread(), time.monotonic()
         except DriverError as exc:
+            if isinstance(exc, TorqueDisabled):  # someone turned it off on purpose: hold until a person clears
+                self.safety.estopped = True
+                log.error("%s; e-stop engaged: torque stays off until `dtxd estop --clear`", exc)
             if bus.state is not State.ERROR:
                 bus.fail(str(exc))
             return None, math.nan

@@ -156,3 +156,21 @@ def test_a_failing_servo_bus_is_published_every_tick_and_its_restart_counted(dae
     assert max(gaps) < 0.5  # a tick is published every period, in error mode too
     assert any(e["source"] == daemon.devices.bus.name for e in errors)
     assert daemon.counters["restarts"] > restarts and daemon.mode == "run"
+
+
+def test_torque_turned_off_under_the_daemon_holds_the_arm_until_a_person_clears(daemon) -> None:
+    zcfg = daemon.cfg.zenoh
+    for i in daemon.cfg.xm430.ids:
+        daemon.devices.twins.bus.servo(i).set("torque_enable", 0)  # as another program on the bus would
+    deadline = time.monotonic() + 10
+    while daemon.mode != "estop" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    st = request(zcfg, "sim", "status", None)
+    assert st["mode"] == "estop" and st["estop"] is True
+    time.sleep(1.0)
+    assert daemon.mode == "estop"  # the bus restarted, yet nothing moves before the clear
+    request(zcfg, "sim", "cmd/estop", {"estop": False})
+    deadline = time.monotonic() + 10
+    while daemon.mode != "run" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert daemon.mode == "run"
