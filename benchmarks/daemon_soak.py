@@ -24,7 +24,7 @@ def run(quick: bool = False) -> dict:
     cfg = Config()
     cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern="random"))
     daemon = Daemon(cfg, sim=True, seed=0)
-    records: list[dict] = []
+    records: list = []
     daemon.tick_listeners.append(records.append)
     cpu0, wall0 = os.times(), time.monotonic()
     exits = []
@@ -33,13 +33,13 @@ def run(quick: bool = False) -> dict:
     except Exception as exc:  # the figure to report: the daemon must never end by itself
         exits.append(repr(exc))
     cpu1, wall = os.times(), time.monotonic() - wall0
-    slack = np.array([r["slack_ms"] for r in records])
-    compute = np.array([r["compute_ms"] for r in records])
-    latency = np.array([r["sensor_to_command_ms"] for r in records if r["sensor_to_command_ms"] is not None])
+    slack = np.array([r.slack_ms for r in records])
+    compute = np.array([r.compute_ms for r in records])
+    latency = np.array([r.sensor_to_command_ms for r in records if r.sensor_to_command_ms is not None])
     return {
         "minutes": minutes,
         "ticks": len(records),
-        "overruns": records[-1]["overruns"] if records else None,
+        "overruns": records[-1].overruns if records else None,
         "slack_ms_p1": float(np.percentile(slack, 1)),
         "slack_ms_median": float(np.median(slack)),
         "compute_ms_p50": float(np.median(compute)),
@@ -48,10 +48,14 @@ def run(quick: bool = False) -> dict:
         "sensor_to_command_ms_p99": float(np.percentile(latency, 99)),
         "cpu_percent_of_one_core": 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall,
         "pattern": "random",
-        "worst_soft_limit_excursion_rad": daemon.worst_excursion,
+        "worst_soft_limit_excursion_rad": daemon.counters["worst_excursion_rad"],
         "commands_braked": daemon.safety.braked,
         "daemon_exits": exits,
-        "modes": {m: sum(r["mode"] == m for r in records) for m in {r["mode"] for r in records}},
+        "modes": {m: sum(r.mode == m for r in records) for m in {r.mode for r in records}},
+        "worst_excursion_rad_by_mode": {
+            m: max(r.excursion_rad for r in records if r.mode == m) for m in {r.mode for r in records}
+        },
+        "ticks_past_soft_limit": sum(r.excursion_rad > 0 for r in records),
         "note": (
             "world, three twins, drivers, DTXNET and Zenoh in one process; CPU includes the twins. Sensor to"
             " command: from the capture of the camera frame a command was computed from to its write, one"

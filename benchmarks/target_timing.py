@@ -27,13 +27,13 @@ def _one(model: str, n: int) -> dict:
     cfg = Config()
     cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, model=model, pattern="off"), zenoh=ZENOH)
     daemon = Daemon(cfg, sim=True, seed=0)
-    records: list[dict] = []
+    records: list = []
     daemon.tick_listeners.append(records.append)
     with running_in_thread(daemon):
         for _ in range(n):
             request(ZENOH, "sim", "cmd/target", {"volume": 1.0, "in": 1.0})
             time.sleep(EVERY)
-    series = tick_series([r for r in records if r["mode"] == "run"])
+    series = tick_series([r for r in records if r.mode == "run"])
     asked, hits = np.flatnonzero(series["target"] > 0), onsets(series["measured"])
     near = [hits[np.abs(hits - a) <= NEAR] - a for a in asked]
     offsets = [int(d[np.argmin(np.abs(d))]) for d in near if len(d)]

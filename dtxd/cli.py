@@ -37,10 +37,12 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="world seed (noise)")
 
     ev = sub.add_parser("eval", help="the paper's experiments on the twin: controllers x target generations")
-    ev.add_argument("--controllers", default="all", help="comma list of type0,1-,2-,3-,1+,2+,3+,oracle or all")
+    ev.add_argument("--controllers", default="all", help="comma list of silent,type0,1-,...,3+,oracle or all")
     ev.add_argument("--targets", default="constant,random", help="comma list of constant,random")
     ev.add_argument("--minutes", type=float, default=1.0, help="control time per run (default 1)")
-    ev.add_argument("--seed", type=int, default=0, help="world and target seed, the same for every controller")
+    ev.add_argument("--seed", type=int, default=0, help="first world and target seed, the same for every controller")
+    ev.add_argument("--seeds", type=int, default=1, help="seeds per run: seed, seed + 1, ... (default 1)")
+    ev.add_argument("--lockstep", action="store_true", help="drive the world directly, as fast as it goes")
     ev.add_argument("--models", type=Path, default=Path("models"), help="folder of the dtxnet-<type>.pt")
     ev.add_argument("--out", type=Path, default=Path("eval"), help="table, JSON and plots (default eval/)")
     ev.add_argument("--oracle-samples", type=int, default=48, help="world rollouts per tick of the oracle (48)")
@@ -67,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 
     collect = sub.add_parser("collect", help="record random-torque babbling through the drivers")
     collect.add_argument("--sim", action="store_true", help="on the twin (the world runs in real time)")
+    collect.add_argument("--lockstep", action="store_true", help="with --sim: drive the world directly, faster")
     collect.add_argument("--steps", type=int, help="steps at 15 Hz (default [collect] steps = 4500)")
     collect.add_argument("--seed", type=int, help="seed of the random walk and the twin (default [collect] seed)")
     collect.add_argument("--out", type=Path, help="dataset path (default: <[collect] out>/babble-<time>.zarr)")
@@ -171,17 +174,24 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from dtxd.evaluate import CONTROLLERS, TARGETS, evaluate
+    from dtxd.eval_report import TARGETS
+    from dtxd.evaluate import CONTROLLERS, evaluate
 
     controllers = list(CONTROLLERS) if args.controllers == "all" else args.controllers.split(",")
+    if args.controllers == "all" and not args.lockstep:
+        controllers.remove("oracle")  # it plans on the world itself: lockstep only
     targets = args.targets.split(",")
     bad = [c for c in controllers if c not in CONTROLLERS] + [t for t in targets if t not in TARGETS]
     if bad:
         raise ValueError(f"unknown controller or target generation: {', '.join(bad)}")
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     from dtxd.oracle import OracleConfig
 
+    seeds = list(range(args.seed, args.seed + args.seeds))
     oracle = OracleConfig(samples=args.oracle_samples, seed=args.seed)
-    evaluate(_load_config(args), controllers, targets, args.minutes, args.seed, args.out, args.models, oracle)
+    cfg = _load_config(args)
+    evaluate(cfg, controllers, targets, args.minutes, seeds, args.out, args.models, oracle, lockstep=args.lockstep)
     print((args.out / "results.md").read_text())
     return 0
 
@@ -223,7 +233,7 @@ def _collect(args: argparse.Namespace) -> int:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = args.out or Path(cfg.collect.out) / f"babble-{'sim-' if args.sim else ''}{stamp}.zarr"
     out.parent.mkdir(parents=True, exist_ok=True)
-    collect(cfg, out, sim=args.sim, steps=args.steps, progress=print_progress)
+    collect(cfg, out, sim=args.sim, steps=args.steps, progress=print_progress, lockstep=args.lockstep)
     print(out)
     return 0
 

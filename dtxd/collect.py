@@ -1,13 +1,13 @@
-"""`dtxd collect`: the paper's random-torque babbling, recorded through the real drivers.
+"""`dtxd collect`: the paper's random-torque babbling (Sec. II-C), recorded as a dataset.
 
-On the robot the drivers talk to the hardware; with `--sim` they talk to the twins of a
-`TwinRig` that runs the world in real time. Either way the loop is the same: every 1/15 s
-(absolute deadlines) read the servos, take the newest camera frame and the audio window that
-ends at the tick, turn them into DTXNET's inputs, choose the next random torque, send it and
-record the step. Overruns are counted; the loop skips ahead and never bursts.
+The control task runs the babbling controller at 15 Hz and the recorder stores every tick. On
+the robot the drivers talk to the hardware; with `--sim` they talk to the twins of a `TwinRig`
+that runs the world in real time; with `--sim --lockstep` the task drives the MuJoCo world
+directly, one period per tick, as fast as the machine allows (the same perception code, the
+same dataset format).
 
 SIGTERM and SIGINT stop it cleanly, as they stop the daemon: the loop ends after the current
-step, the dataset is flushed and closed with its counters, torque goes off and the drivers and
+tick, the dataset is flushed and closed with its counters, torque goes off and the drivers and
 twins close (the microphone twin's temporary directory with them).
 """
 
@@ -16,84 +16,23 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-import math
 import signal
 import sys
 import threading
-import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from drivers.base import DriverError
-from drivers.d435 import D435Driver
-from drivers.mic import MicDriver
-from drivers.xm430 import WatchdogExpired, XM430Driver
-from dtxd.babble import RandomTorque
-from dtxd.cache import StateCache
 from dtxd.config import Config
-from dtxd.dataset import DatasetWriter, Step
-from dtxd.perception.image import ImagePipeline
-from dtxd.perception.sound import band_peak
+from dtxd.dataset import DatasetWriter
+from dtxd.runtime.controllers import Babbling
+from dtxd.runtime.devices import Supervisor, open_devices, wait_for_sensors
+from dtxd.runtime.loop import ControlTask, LockstepClock, Staleness, TickRecord, WallClock
+from dtxd.runtime.recorder import Recorder
+from dtxd.runtime.robot import DriverRobot, Observation, WorldRobot
+from dtxd.safety import Safety, SafetyConfig
 from dtxd.versions import versions
 
 log = logging.getLogger(__name__)
-FRAME_WAIT = 2.0  # s the loop waits for the first camera frame and audio before it starts
-
-
-@dataclass
-class Devices:
-    """The three drivers, active, and the cache they feed."""
-
-    bus: XM430Driver
-    camera: D435Driver
-    mic: MicDriver
-    cache: StateCache
-    background: np.ndarray
-    twins: object | None = None  # the TwinRig under --sim (tests inject faults through it), else None
-
-
-@contextlib.contextmanager
-def open_devices(cfg: Config, sim: bool, seed: int, background: np.ndarray | None = None) -> Iterator[Devices]:
-    """Configure and activate the drivers (on the twins with `sim`); always leave them safe."""
-    stack = contextlib.ExitStack()
-    with stack:
-        xm430_cfg, d435_cfg, mic_cfg, device, rig = cfg.xm430, cfg.d435, cfg.mic, None, None
-        if sim:
-            from sim.rig import TwinRig
-
-            rig = stack.enter_context(TwinRig(seed=seed, ids=cfg.xm430.ids))
-            xm430_cfg = dataclasses.replace(xm430_cfg, port=rig.bus.port)
-            mic_cfg = dataclasses.replace(mic_cfg, device=rig.mic.device_name)
-            device, background = rig.camera.device, rig.background
-        bus, camera, mic = XM430Driver(xm430_cfg), D435Driver(d435_cfg, device=device), MicDriver(mic_cfg)
-        cache = StateCache(audio_window=mic.window)
-        camera.add_listener(cache.on_frame)
-        # The bus first: a wrong port is the likeliest mistake. The drivers close before the rig
-        # (ExitStack unwinds in reverse), so the twins outlive the drivers talking to them.
-        for driver in (bus, camera, mic):
-            stack.callback(driver.close)
-            driver.configure()
-        if background is None:
-            raise DriverError("no background frame: the empty-scene picture is needed for the silhouettes")
-        for driver in (bus, camera, mic):
-            driver.activate()
-        if sim:
-            rig.run_realtime()
-        yield Devices(bus, camera, mic, cache, background, rig)
-
-
-def wait_for_sensors(dev: Devices, window: int) -> None:
-    """Block until the camera and the microphone have delivered, or raise DriverError."""
-    deadline = time.monotonic() + FRAME_WAIT
-    while time.monotonic() < deadline:
-        snap = dev.cache.snapshot(time.monotonic(), window)
-        if snap.frame is not None and snap.audio is not None and snap.audio.missing == 0:
-            return
-        time.sleep(0.02)
-    raise DriverError(f"no camera frame or not {window} audio samples within {FRAME_WAIT} s of starting")
 
 
 def collect(
@@ -102,86 +41,90 @@ def collect(
     sim: bool,
     steps: int | None = None,
     progress: Callable[[int, int, dict], None] | None = None,
+    lockstep: bool = False,
 ) -> Path:
     """Record `steps` of random torque into a new dataset at `out`; returns its path."""
     c = cfg.collect
     steps = steps or c.steps
-    rng = np.random.default_rng(c.seed)
-    babble = RandomTorque(cfg.babble, rng)
-    calibration = cfg.sound.calibration()
-    period = 1.0 / c.rate
+    if lockstep and not sim:
+        raise ValueError("--lockstep runs the twin's world directly: it needs --sim")
     attrs = {
         "seed": c.seed,
         "sim": sim,
+        "lockstep": lockstep,
         "control_rate": c.rate,
         "config": json_safe(dataclasses.asdict(cfg)),
-        "calibration": calibration.as_dict() if calibration else None,
+        "calibration": cfg.sound.calibration().as_dict() if cfg.sound.calibration() else None,
         "raw_every": c.raw_every,
         "versions": versions(),
     }
-    stats = {"overruns": 0, "hits": 0, "watchdog_expiries": 0, "bus_restarts": 0}
-    done = 0
-    with StopSignals() as stop, open_devices(cfg, sim, c.seed) as dev:
-        pipeline = ImagePipeline(dev.background, cfg.image)
-        writer = DatasetWriter(out, attrs, dev.background)
-        t0 = next_tick = time.monotonic()
-        last_frame_seq, mask, flow = -1, None, None
-        loud = False
+    with StopSignals() as stop, _robot(cfg, sim, lockstep) as (robot, background, clock, restarts):
+        recorder = Recorder(DatasetWriter(out, attrs, background), c.raw_every)
+        task = ControlTask(
+            robot,
+            Babbling(cfg.babble, c.seed, cfg.control.T_control, name="babbling"),
+            # The paper's babbling turns back past the soft limits itself; the velocity brake would
+            # replace most of its commands (64 % of steps in a 60 s run), so collection goes without it.
+            Safety(dataclasses.replace(SafetyConfig.of(cfg), brake=False)),
+            clock,
+            c.rate,
+            cfg.control.T_control,
+            staleness=Staleness(cfg.daemon.stale_joints, cfg.daemon.stale_frame, cfg.daemon.stale_audio),
+            listeners=[recorder],
+        )
+        if progress is not None:
+            task.listeners.append(_progress(task, steps, progress))
         try:
-            if not stop.received:
-                wait_for_sensors(dev, cfg.sound.window)
-                t0 = next_tick = time.monotonic()
-            for k in range(steps):
-                if stop.received:
-                    break
-                now = time.monotonic()
-                if now < next_tick:
-                    time.sleep(next_tick - now)
-                reading = _read_bus(dev.bus, stats)
-                if reading is None:  # the bus failed and was restarted: this step is lost
-                    next_tick = time.monotonic() + period
-                    continue
-                snap = dev.cache.snapshot(time.monotonic(), cfg.sound.window)
-                if snap.frame.seq != last_frame_seq:
-                    mask, flow = pipeline(snap.frame.value.image)
-                    last_frame_seq = snap.frame.seq
-                v = band_peak(snap.audio.samples, cfg.mic.sample_rate)
-                o = float(calibration.task_state(v)) if calibration else math.nan
-                u = babble(reading.angle)
-                dev.bus.write(u)
-                raw = snap.frame.value.image if k % c.raw_every == 0 else None
-                writer.append(
-                    Step(snap.t - t0, reading.angle, reading.velocity, reading.torque, u, mask, flow, o, v), raw
-                )
-                now_loud = calibration is not None and o > 0
-                stats["hits"] += int(now_loud and not loud)
-                loud = now_loud
-                next_tick += period
-                if time.monotonic() > next_tick:
-                    skipped = math.floor((time.monotonic() - next_tick) / period) + 1
-                    stats["overruns"] += skipped
-                    next_tick += skipped * period
-                done = k + 1
-                if progress is not None:
-                    progress(k + 1, steps, stats)
+            task.run(ticks=steps, stop=stop.event)
         finally:
             if stop.received:
                 if progress is not None:
                     sys.stderr.write("\n")  # end the progress line before the log lines
-                log.warning("%s received: collection stopped after %d of %d steps", stop.received, done, steps)
+                log.warning(
+                    "%s received: collection stopped after %d of %d steps", stop.received, task.counters.ticks, steps
+                )
+            counts = {"overruns": task.counters.overruns, "hits": task.counters.hits, "bus_restarts": restarts()}
+            counts["watchdog_expiries"] = getattr(robot, "watchdog_expiries", 0)
             try:
-                for key in ("overruns", "watchdog_expiries", "bus_restarts", "hits"):
-                    writer.set_attr(key, stats[key])
+                for key, value in counts.items():
+                    recorder.writer.set_attr(key, value)
             finally:
-                writer.close()
-            log.info("dataset %s closed with %d steps", out, writer.n_steps)
+                recorder.close()
+            log.info("dataset %s closed with %d steps", out, recorder.writer.n_steps)
     return out
 
 
-class StopSignals:
-    """SIGTERM and SIGINT set `received` (the signal's name) instead of ending the process.
+@contextlib.contextmanager
+def _robot(cfg: Config, sim: bool, lockstep: bool) -> Iterator[tuple]:
+    """(robot, background, clock, restart count) for the drivers in real time or the world in lockstep."""
+    calibration, window = cfg.sound.calibration(), cfg.sound.window
+    if lockstep:
+        from sim.world import World
 
-    The collection loop checks it every step, so it stops between steps and everything is
+        world = World(seed=cfg.collect.seed)
+        try:
+            robot = WorldRobot(world, cfg.image, calibration, window)
+            yield robot, robot.background, LockstepClock(), lambda: 0
+        finally:
+            world.close()
+        return
+    with open_devices(cfg, sim, cfg.collect.seed) as dev:
+        wait_for_sensors(dev, window)
+        with Supervisor((dev.bus, dev.camera, dev.mic), lambda name, err: log.warning("%s: %s", name, err)) as sup:
+            yield DriverRobot(dev, cfg.image, calibration, window), dev.background, WallClock(), lambda: sup.restarts
+
+
+def _progress(task: ControlTask, total: int, show: Callable[[int, int, dict], None]):
+    def on_tick(record: TickRecord, obs: Observation | None) -> None:
+        show(record.tick + 1, total, {"hits": task.counters.hits, "overruns": task.counters.overruns})
+
+    return on_tick
+
+
+class StopSignals:
+    """SIGTERM and SIGINT set `received` (the signal's name) and `event` instead of ending the process.
+
+    The control task checks the event every tick, so it stops between ticks and everything is
     closed in order. The handlers before are restored on exit; outside the main thread (where
     Python cannot install handlers) this does nothing.
     """
@@ -190,10 +133,12 @@ class StopSignals:
 
     def __init__(self) -> None:
         self.received: str | None = None
+        self.event = threading.Event()
         self._previous: dict[int, object] = {}
 
     def _handle(self, signum: int, frame: object) -> None:
         self.received = signal.Signals(signum).name  # only a flag: the loop logs and stops
+        self.event.set()
 
     def __enter__(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():
@@ -214,28 +159,6 @@ def json_safe(value: object) -> object:
     if isinstance(value, list | tuple):
         return [json_safe(v) for v in value]
     return value
-
-
-MAX_BUS_RESTARTS = 5
-
-
-def _read_bus(bus: XM430Driver, stats: dict):
-    """One read; a stalled loop re-arms the watchdog, a failed bus is restarted (both counted)."""
-    try:
-        return bus.read()
-    except WatchdogExpired as exc:  # the loop stalled and the servos stopped themselves
-        log.warning("%s; re-arming and going on", exc)
-        stats["watchdog_expiries"] += 1
-        bus.rearm()
-        return bus.read()
-    except DriverError as exc:
-        stats["bus_restarts"] += 1
-        if stats["bus_restarts"] > MAX_BUS_RESTARTS:
-            raise
-        log.warning("%s; restarting the bus (%d of %d)", exc, stats["bus_restarts"], MAX_BUS_RESTARTS)
-        bus.configure()
-        bus.activate()
-        return None
 
 
 def print_progress(done: int, total: int, stats: dict) -> None:

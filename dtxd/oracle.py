@@ -15,8 +15,6 @@ chooses u(1..T_control-1), of which u(1) is sent at the next tick.
 
 from __future__ import annotations
 
-import sys
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,8 +24,8 @@ from dtxd.dtxnet.control import ControlConfig, ControlStep
 from dtxd.metrics import control_loss
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration
+from dtxd.runtime.robot import Observation, WorldRobot
 from dtxd.safety import Safety, SafetyConfig
-from dtxd.timeline import Timeline, make_pattern, next_horizon
 from sim.world import World
 
 
@@ -148,54 +146,21 @@ class Oracle:
         return batch[k], outs[k], losses[k]
 
 
-def run_oracle(
-    cfg: Config,
-    calibration: SoundCalibration,
-    targets: str,
-    seconds: float,
-    seed: int,
-    oracle: OracleConfig | None = None,
-) -> list[dict]:
-    """Control the twin's world in lockstep with the oracle; one record per tick, as the daemon's."""
-    world = World(seed=seed)
-    period, T = 1.0 / cfg.collect.rate, cfg.control.T_control
-    if cfg.collect.rate != world.params.control_rate:
-        rate = world.params.control_rate
-        raise ValueError(f"the oracle steps the twin one period per tick: collect.rate must be {rate} Hz")
-    window = cfg.sound.window
-    safety = Safety(SafetyConfig.of(cfg))
-    planner = Oracle(world, cfg.control, safety.config, calibration, window, oracle or OracleConfig(seed=seed))
-    timeline, pattern = Timeline(), make_pattern(targets, cfg.collect.rate, seed)
-    audio, u_next, records = np.zeros(window, np.float32), np.zeros(2), []
-    ticks = round(seconds * cfg.collect.rate)
-    for k in range(ticks):
-        t = world.time
-        v = band_peak(audio[-window:], world.params.sound.sample_rate)
-        u = safety.filter(u_next, *_angle_velocity(world))
-        horizon = next_horizon(timeline, pattern, k, t, period, T)
-        started = time.perf_counter()
-        result = planner.step(world, audio, u, horizon)
-        compute = time.perf_counter() - started
-        u_next = result.u_send
-        world.step(u)
-        audio = np.concatenate([audio, world.pull_audio()])[-window:]
-        records.append(
-            {
-                "tick": k,
-                "target": horizon.tolist(),
-                "predicted": result.o_pred.tolist(),
-                "measured": float(calibration.task_state(v)),
-                "command": u.tolist(),
-                "loss": result.loss,
-                "compute_ms": 1e3 * compute,
-                "overruns": 0,
-                "mode": "run",
-            }
-        )
-        if (k + 1) % max(1, ticks // 10) == 0 or k + 1 == ticks:
-            print(f"  oracle {k + 1}/{ticks} ticks", file=sys.stderr, flush=True)
-    world.close()
-    return records
+class OraclePolicy:
+    """The oracle as the control task's controller: it plans on the lockstep robot's own world."""
+
+    name = "oracle"
+    needs_image = False
+
+    def __init__(self, robot: WorldRobot, cfg: Config, calibration: SoundCalibration, oracle: OracleConfig) -> None:
+        self.robot = robot
+        self.planner = Oracle(robot.world, cfg.control, SafetyConfig.of(cfg), calibration, cfg.sound.window, oracle)
+
+    def reset(self) -> None:
+        """The plan carries over: the oracle always knows the world."""
+
+    def step(self, obs: Observation, horizon: np.ndarray, applied: np.ndarray) -> ControlStep:
+        return self.planner.step(self.robot.world, self.robot.audio, applied, horizon)
 
 
 def _angle_velocity(world: World) -> tuple[np.ndarray, np.ndarray]:

@@ -25,8 +25,10 @@ class SafetyConfig:
     theta_min: tuple[float, ...] = (-1.2, -1.5)  # rad, soft joint limits
     theta_max: tuple[float, ...] = (0.6, 1.5)  # rad
     push_back: float = 0.1  # N m towards the inside past a soft limit (the collection's du_max)
-    brake_decel: float = 10.0  # rad/s^2 the arm is assumed to stop at under full braking torque
+    brake_decel: float = 5.0  # rad/s^2 the arm is assumed to stop at, braked at full torque (measured: 30+)
     brake_lead: float = 1.0  # control periods before a brake command takes effect
+    brake: bool = True  # the velocity-aware brake; collection turns it off to babble as the paper does
+    whip_speed: float = 3.0  # rad/s: while one joint brakes, the others are braked above this speed
     period: float = 1.0 / 15.0  # s, the control period
     safe_torque: float = 0.0  # N m held in safe mode (stale sensors)
 
@@ -105,10 +107,15 @@ class Safety:
             return np.zeros_like(u)
         out = np.clip(np.nan_to_num(np.asarray(u, dtype=float), nan=0.0), -c.torque_limit, c.torque_limit)
         lo, hi = np.asarray(c.theta_min), np.asarray(c.theta_max)
-        if self._heading_past(angle, velocity, lo, hi):
-            # Stop the whole arm, not one joint: a swinging elbow drags the shoulder past its limit
-            # against the shoulder's own full torque.
-            out = -c.torque_limit * np.sign(velocity)
+        toward = self._heading_past(angle, velocity, lo, hi) if c.brake else np.zeros(len(out), int)
+        if toward.any():
+            # A joint heading for its limit gets full torque away from it. The others are braked
+            # when fast (a swinging elbow drags the shoulder past its limit against the shoulder's
+            # full torque), else left unpowered: the links make slow velocity readings swing in
+            # sign, and braking on them would shake the arm towards its limits.
+            omega = np.nan_to_num(np.asarray(velocity, dtype=float))
+            whip = np.where(np.abs(omega) > c.whip_speed, -np.sign(omega), 0.0)
+            out = np.where(toward != 0, -toward, whip) * c.torque_limit
             self.braked += 1
         # Past a soft limit the command must point back inside, at least push_back strong.
         out = np.where(angle > hi, np.minimum(out, -c.push_back), out)
@@ -117,12 +124,12 @@ class Safety:
             self.clamped += 1
         return out
 
-    def _heading_past(self, angle: np.ndarray, velocity: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
-        """Whether a joint, braked from the next period on, would stop past its soft limit."""
+    def _heading_past(self, angle: np.ndarray, velocity: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Per joint: +1 (-1) if, braked from the next period on, it would stop past its upper (lower) limit."""
         c = self.config
         omega = np.nan_to_num(np.asarray(velocity, dtype=float))
         stop = angle + omega * c.brake_lead * c.period + omega * np.abs(omega) / (2 * c.brake_decel)
-        return bool(np.any(((stop > hi) & (omega > 0)) | ((stop < lo) & (omega < 0))))
+        return np.where((stop > hi) & (omega > 0), 1, 0) - np.where((stop < lo) & (omega < 0), 1, 0)
 
     def safe_command(self, motors: int) -> np.ndarray:
         """What safe mode holds: the configured torque (zero by default)."""

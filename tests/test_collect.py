@@ -15,6 +15,8 @@ import pytest
 from dtxd.babble import BabbleConfig
 from dtxd.cli import main
 from dtxd.dataset import open_run, raw_frames
+from dtxd.runtime.controllers import Babbling
+from dtxd.safety import SafetyConfig
 
 
 def test_a_killed_collection_leaves_a_readable_run(killed_run) -> None:
@@ -37,19 +39,37 @@ def test_steps_are_15_hz_and_the_sensors_are_live(killed_run) -> None:
     assert run.arrays["v"].max() > 0.02  # the drum was hit
 
 
-def test_the_recorded_commands_follow_the_papers_random_torque(killed_run) -> None:
+def test_the_recorded_commands_follow_the_papers_random_torque_through_the_safety_layer(killed_run) -> None:
     run = open_run(killed_run[0])
-    cfg = BabbleConfig()
+    cfg, safety = BabbleConfig(), SafetyConfig()
     u, q = run.arrays["command"], run.arrays["angle"]
     du = np.diff(u, axis=0)
     assert np.abs(u).max() <= cfg.u_max + 1e-6
-    assert np.abs(du).max() <= cfg.du_max + 1e-6
-    above = q[1:] > np.array(cfg.theta_max)  # past the soft limit, du is -du_max unless clamped
-    pushed = np.isclose(du, -cfg.du_max, atol=1e-6) | np.isclose(u[1:], cfg.u_min, atol=1e-6)
-    assert above.any() and pushed[above].all()
-    below = q[1:] < np.array(cfg.theta_min)
-    pulled = np.isclose(du, cfg.du_max, atol=1e-6) | np.isclose(u[1:], cfg.u_max, atol=1e-6)
-    assert below.any() and pulled[below].all()
+    # The walk moves by at most du_max a step (collection babbles without the velocity brake),
+    # except where the safety layer pushed back past a soft limit.
+    assert (np.abs(du) <= cfg.du_max + 1e-6).all(axis=1).mean() > 0.9
+    # Past a soft limit, the command sent points back inside, at least push_back strong.
+    above, below = q > np.array(cfg.theta_max), q < np.array(cfg.theta_min)
+    assert above.any() and (u[above] <= -safety.push_back + 1e-6).all()
+    assert below.any() and (u[below] >= safety.push_back - 1e-6).all()
+
+
+def test_the_babbling_walk_turns_back_past_the_soft_limits() -> None:
+    cfg = BabbleConfig()
+    walk = Babbling(cfg, seed=0, horizon=8)
+    inside = np.zeros(2)
+    first = walk.step(_obs(inside), np.zeros(8), np.zeros(2)).u_send
+    assert np.abs(first).max() <= cfg.du_max
+    past = np.array([cfg.theta_max[0] + 0.1, cfg.theta_min[1] - 0.1])
+    second = walk.step(_obs(past), np.zeros(8), np.zeros(2)).u_send
+    np.testing.assert_allclose(second - first, [-cfg.du_max, cfg.du_max])
+
+
+def _obs(angle: np.ndarray):
+    from dtxd.runtime.robot import Observation
+
+    z = np.zeros(2)
+    return Observation(0.0, angle, z, z, 0.0, None, None, float("-inf"), None, 0.0, 0.0, 0.0, 0)
 
 
 def test_measured_torque_follows_the_command(killed_run) -> None:

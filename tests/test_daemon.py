@@ -105,7 +105,7 @@ def test_a_stale_camera_puts_the_daemon_in_safe_mode_and_it_recovers(daemon) -> 
     daemon.devices.camera.deactivate()
     time.sleep(0.8)
     assert daemon.mode == "safe" and "camera" in daemon.reason
-    assert np.allclose(daemon.last["command"], 0.0)
+    assert np.allclose(daemon.last.command, 0.0)
     daemon.devices.camera.activate()
     time.sleep(0.8)
     assert daemon.mode == "run"

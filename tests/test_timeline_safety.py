@@ -86,11 +86,12 @@ def test_a_fast_arm_is_braked_before_its_soft_limit_and_a_slow_one_is_not() -> N
     s = Safety(SafetyConfig())
     near = np.array([0.3, 0.0])  # 0.3 rad inside the shoulder's upper limit
     np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([0.5, 0.0])), [0.2, 0.1])
-    # At 4 rad/s it cannot stop in 0.3 rad: the whole arm brakes against its motion.
-    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([4.0, -1.0])), [-0.3, 0.3])
-    assert s.braked == 1
+    # At 4 rad/s it cannot stop in 0.3 rad: full torque away from the limit, and none on the other joint.
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([4.0, -1.0])), [-0.3, 0.0])
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([4.0, -5.0])), [-0.3, 0.3])
+    assert s.braked == 2
     # Heading away from the limit is never braked.
-    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([-4.0, 0.0])), [0.2, 0.1])
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([-1.0, 0.0])), [0.2, 0.1])
 
 
 def test_the_brake_keeps_full_torque_pushes_within_a_tenth_of_a_radian_of_the_soft_limits(world) -> None:

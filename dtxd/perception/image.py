@@ -28,6 +28,9 @@ class ImageConfig:
     farneback: tuple[float, int, int, int, int, float] = (0.5, 2, 9, 3, 5, 1.1)
 
     def __post_init__(self) -> None:
+        # OpenCV needs the int positions as ints; JSON and checkpoints may hand them over as floats.
+        kinds = (float, int, int, int, int, float)
+        object.__setattr__(self, "farneback", tuple(k(v) for k, v in zip(kinds, self.farneback, strict=True)))
         if self.blur < 1 or self.blur % 2 == 0:
             raise ValueError(f"image blur must be an odd kernel size >= 1, got {self.blur}")
         if not 0 < self.threshold < 255:

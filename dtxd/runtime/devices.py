@@ -1,0 +1,123 @@
+"""The hardware bundle: the three drivers, active, and the state cache they feed (or their twins with --sim)."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.base import Driver, DriverError, State
+from drivers.d435 import D435Driver
+from drivers.mic import MicDriver
+from drivers.xm430 import XM430Driver
+from dtxd.cache import StateCache
+from dtxd.config import Config
+
+log = logging.getLogger(__name__)
+FRAME_WAIT = 2.0  # s to wait for the first camera frame and audio before control starts
+
+
+@dataclass
+class Devices:
+    """The three drivers, active, and the cache they feed."""
+
+    bus: XM430Driver
+    camera: D435Driver
+    mic: MicDriver
+    cache: StateCache
+    background: np.ndarray
+    twins: object | None = None  # the TwinRig under --sim (tests inject faults through it), else None
+
+
+@contextlib.contextmanager
+def open_devices(cfg: Config, sim: bool, seed: int, background: np.ndarray | None = None) -> Iterator[Devices]:
+    """Configure and activate the drivers (on the twins with `sim`); always leave them safe."""
+    stack = contextlib.ExitStack()
+    with stack:
+        xm430_cfg, d435_cfg, mic_cfg, device, rig = cfg.xm430, cfg.d435, cfg.mic, None, None
+        if sim:
+            from sim.rig import TwinRig
+
+            rig = stack.enter_context(TwinRig(seed=seed, ids=cfg.xm430.ids))
+            xm430_cfg = dataclasses.replace(xm430_cfg, port=rig.bus.port)
+            mic_cfg = dataclasses.replace(mic_cfg, device=rig.mic.device_name)
+            device, background = rig.camera.device, rig.background
+        bus, camera, mic = XM430Driver(xm430_cfg), D435Driver(d435_cfg, device=device), MicDriver(mic_cfg)
+        cache = StateCache(audio_window=mic.window)
+        camera.add_listener(cache.on_frame)
+        # The bus first: a wrong port is the likeliest mistake. The drivers close before the rig
+        # (ExitStack unwinds in reverse), so the twins outlive the drivers talking to them.
+        for driver in (bus, camera, mic):
+            stack.callback(driver.close)
+            driver.configure()
+        if background is None:
+            raise DriverError("no background frame: the empty-scene picture is needed for the silhouettes")
+        for driver in (bus, camera, mic):
+            driver.activate()
+        if sim:
+            rig.run_realtime()
+        yield Devices(bus, camera, mic, cache, background, rig)
+
+
+def wait_for_sensors(dev: Devices, window: int) -> None:
+    """Block until the camera and the microphone have delivered, or raise DriverError."""
+    deadline = time.monotonic() + FRAME_WAIT
+    while time.monotonic() < deadline:
+        snap = dev.cache.snapshot(time.monotonic(), window)
+        if snap.frame is not None and snap.audio is not None and snap.audio.missing == 0:
+            return
+        time.sleep(0.02)
+    raise DriverError(f"no camera frame or not {window} audio samples within {FRAME_WAIT} s of starting")
+
+
+class Supervisor:
+    """Restarts each driver that fell into ERROR, in a thread of its own; every error and restart is reported.
+
+    One policy for every driver and every program (daemon, collect): check every `poll` s, and
+    after a failed restart wait `backoff` s before the next try.
+    """
+
+    def __init__(
+        self,
+        drivers: tuple[Driver, ...],
+        on_error: Callable[[str, str], None],
+        poll: float = 0.1,
+        backoff: float = 2.0,
+    ) -> None:
+        self.drivers, self.on_error, self.poll, self.backoff = drivers, on_error, poll, backoff
+        self.restarts = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="supervisor", daemon=True)
+
+    def __enter__(self) -> Supervisor:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+    def _watch(self) -> None:
+        retry_at = dict.fromkeys(self.drivers, 0.0)
+        while not self._stop.wait(self.poll):
+            for d in self.drivers:
+                if d.state is State.ERROR and time.monotonic() >= retry_at[d]:
+                    retry_at[d] = time.monotonic() + (0.0 if self._restart(d) else self.backoff)
+
+    def _restart(self, driver: Driver) -> bool:
+        self.on_error(driver.name, driver.error or "failed")
+        try:
+            driver.configure()
+            driver.activate()
+        except DriverError as exc:
+            self.on_error(driver.name, f"restart failed: {exc}")
+            return False
+        self.restarts += 1
+        log.info("%s restarted", driver.name)
+        return True

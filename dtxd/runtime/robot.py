@@ -1,0 +1,197 @@
+"""The robot as the control task sees it: an observation in, a torque command out.
+
+Two implementations, one observation:
+- `DriverRobot`: the three drivers and the state cache, on the hardware or on the twins in real
+  time. Reading it blocks on the servo bus.
+- `WorldRobot`: the MuJoCo world itself, in lockstep. It renders the camera view and takes the
+  period's audio at each tick, and writing a command advances the world by one period.
+Both feed the same perception code (silhouette and flow, band peak, task state), so an
+observation means the same on either clock.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from drivers.base import DriverError, State
+from drivers.xm430 import TorqueDisabled, WatchdogExpired
+from dtxd.perception.image import ImageConfig, ImagePipeline
+from dtxd.perception.sound import band_peak
+from dtxd.perception.task import SoundCalibration
+
+
+class BusFault(Exception):
+    """The servo bus gave no reading this tick; `torque_lost` when someone turned torque off under us."""
+
+    def __init__(self, reason: str, torque_lost: bool = False) -> None:
+        super().__init__(reason)
+        self.torque_lost = torque_lost
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One tick's view of the robot: joints, silhouette and flow, band peak v, task state o, and their times."""
+
+    t: float  # s, the tick on the task's clock
+    angle: np.ndarray  # rad, per motor
+    velocity: np.ndarray  # rad/s
+    torque: np.ndarray  # N m
+    joints_time: float  # s, when the servos were read
+    mask: np.ndarray | None  # (64, 64) uint8 silhouette of the newest frame; None before the first
+    flow: np.ndarray | None  # (2, 64, 64) float32 optical flow
+    frame_time: float  # s, capture time of that frame (-inf: none)
+    image: np.ndarray | None  # the newest raw RGB frame, the mask's (for recordings)
+    v: float  # band peak of the audio window ending at t
+    o: float  # task state from v (nan when no calibration)
+    audio_age: float  # s since the audio window's end (inf: no audio)
+    audio_missing: int  # samples missing from the window
+
+    @property
+    def frame_age(self) -> float:
+        return self.t - self.frame_time
+
+    @property
+    def joints(self) -> np.ndarray:
+        """DTXNET's joint input: angle, velocity, torque."""
+        return np.concatenate([self.angle, self.velocity, self.torque])
+
+    @property
+    def dtxnet_image(self) -> np.ndarray | None:
+        """DTXNET's image input: (mask, flow x, flow y), 3 x 64 x 64."""
+        if self.mask is None:
+            return None
+        return np.concatenate([self.mask[None].astype(np.float32), self.flow])
+
+
+class Robot(Protocol):
+    """What the control task reads and commands."""
+
+    motors: int
+
+    def read(self, t: float) -> Observation:
+        """The observation at tick time t; BusFault when the servos gave nothing."""
+        ...
+
+    def write(self, u: np.ndarray) -> None:
+        """Send the torque command (N m, per motor)."""
+        ...
+
+
+class _Perception:
+    """Frame -> (mask, flow) once per new frame, audio window -> (v, o)."""
+
+    def __init__(self, background: np.ndarray, image: ImageConfig, calibration: SoundCalibration | None, rate: float):
+        self.pipeline = ImagePipeline(background, image)
+        self.calibration, self.sample_rate = calibration, rate
+        self.mask: np.ndarray | None = None
+        self.flow: np.ndarray | None = None
+
+    def frame(self, image: np.ndarray) -> None:
+        self.mask, self.flow = self.pipeline(image)
+
+    def sound(self, samples: np.ndarray) -> tuple[float, float]:
+        v = band_peak(samples, self.sample_rate)
+        return v, float(self.calibration.task_state(v)) if self.calibration else math.nan
+
+
+class DriverRobot:
+    """The drivers and the state cache (dtxd.devices.Devices), read at the tick: hardware or twins in real time."""
+
+    def __init__(self, devices, image: ImageConfig, calibration: SoundCalibration | None, window: int) -> None:
+        self.devices, self.window = devices, window
+        self.motors = len(devices.bus.config.ids)
+        self._perception = _Perception(devices.background, image, calibration, devices.mic.config.sample_rate)
+        self._frame_seq = -1
+        self.watchdog_expiries = 0
+
+    def read(self, t: float) -> Observation:
+        bus = self.devices.bus
+        reading, joints_time = self._read_bus(bus)
+        snap = self.devices.cache.snapshot(t, self.window)
+        image = snap.frame.value.image if snap.frame is not None else None
+        if snap.frame is not None and snap.frame.seq != self._frame_seq:
+            self._perception.frame(image)
+            self._frame_seq = snap.frame.seq
+        audio = snap.audio
+        v, o = self._perception.sound(audio.samples) if audio is not None else (0.0, 0.0)
+        return Observation(
+            t=t,
+            angle=reading.angle,
+            velocity=reading.velocity,
+            torque=reading.torque,
+            joints_time=joints_time,
+            mask=self._perception.mask,
+            flow=self._perception.flow,
+            frame_time=snap.frame_time,
+            image=image,
+            v=v,
+            o=o,
+            audio_age=audio.age if audio is not None else math.inf,
+            audio_missing=audio.missing if audio is not None else self.window,
+        )
+
+    def _read_bus(self, bus):
+        if bus.state is not State.ACTIVE:
+            raise BusFault(f"servo bus {bus.state.value}: {bus.error or 'restarting'}")
+        try:
+            return bus.read(), time.monotonic()
+        except WatchdogExpired:  # the loop stalled past the Bus Watchdog: the servos stopped themselves
+            self.watchdog_expiries += 1
+            bus.rearm()
+            return bus.read(), time.monotonic()
+        except DriverError as exc:
+            if bus.state is not State.ERROR:
+                bus.fail(str(exc))
+            raise BusFault(str(exc), torque_lost=isinstance(exc, TorqueDisabled)) from exc
+
+    def write(self, u: np.ndarray) -> None:
+        self.devices.bus.write(u)
+
+
+class WorldRobot:
+    """The MuJoCo world in lockstep: a command written at one tick is applied until the next is read.
+
+    `read(t)` first advances the world to t with the pending command, so that the controller's
+    update sees the world at t with u_opt(i=0) still to be applied, as in real time.
+    """
+
+    def __init__(self, world, image: ImageConfig, calibration: SoundCalibration | None, window: int) -> None:
+        self.world, self.window = world, window
+        self.motors = 2
+        self.period = 1.0 / world.params.control_rate
+        self.background = world.render_background()
+        self._perception = _Perception(self.background, image, calibration, world.params.sound.sample_rate)
+        self.audio = np.zeros(window, np.float32)  # the window ending at the world's time
+        self.pending = np.zeros(self.motors)
+
+    def read(self, t: float) -> Observation:
+        while self.world.time < t - 0.5 * self.period:
+            self.world.step(self.pending)
+            self.audio = np.concatenate([self.audio, self.world.pull_audio()])[-self.window :]
+        js = self.world.joint_state()
+        image = self.world.render()
+        self._perception.frame(image)
+        v, o = self._perception.sound(self.audio)
+        return Observation(
+            t=t,
+            angle=js.angle,
+            velocity=js.velocity,
+            torque=js.torque,
+            joints_time=t,
+            mask=self._perception.mask,
+            flow=self._perception.flow,
+            frame_time=t,
+            image=image,
+            v=v,
+            o=o,
+            audio_age=0.0,
+            audio_missing=0,
+        )
+
+    def write(self, u: np.ndarray) -> None:
+        self.pending = np.asarray(u, dtype=float)
