@@ -110,7 +110,8 @@ def _robot(cfg: Config, sim: bool, lockstep: bool) -> Iterator[tuple]:
         return
     with open_devices(cfg, sim, cfg.collect.seed) as dev:
         wait_for_sensors(dev, window)
-        with Supervisor((dev.bus, dev.camera, dev.mic), lambda name, err: log.warning("%s: %s", name, err)) as sup:
+        drivers, warn = (dev.bus, dev.camera, dev.mic), lambda name, err: log.warning("%s: %s", name, err)
+        with Supervisor(drivers, warn, {dev.bus: dev.bus_lock}) as sup:
             yield DriverRobot(dev, cfg.image, calibration, window), dev.background, WallClock(), lambda: sup.restarts
 
 

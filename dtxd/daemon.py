@@ -249,7 +249,8 @@ class Daemon:
 
     @contextlib.contextmanager
     def _supervised(self, dev: Devices):
-        with Supervisor((dev.bus, dev.camera, dev.mic), self._driver_error) as self.supervisor:
+        locks = {dev.bus: dev.bus_lock}
+        with Supervisor((dev.bus, dev.camera, dev.mic), self._driver_error, locks) as self.supervisor:
             yield
 
     def _driver_error(self, source: str, error: str) -> None:

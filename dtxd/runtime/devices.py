@@ -33,6 +33,7 @@ class Devices:
     cache: StateCache
     background: np.ndarray
     twins: object | None = None  # the TwinRig under --sim (tests inject faults through it), else None
+    bus_lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)  # the control thread or the supervisor
 
 
 @contextlib.contextmanager
@@ -87,10 +88,12 @@ class Supervisor:
         self,
         drivers: tuple[Driver, ...],
         on_error: Callable[[str, str], None],
+        locks: dict[Driver, threading.Lock] | None = None,
         poll: float = 0.1,
         backoff: float = 2.0,
     ) -> None:
         self.drivers, self.on_error, self.poll, self.backoff = drivers, on_error, poll, backoff
+        self.locks = locks or {}  # a driver another thread also recovers (the bus: the control thread re-arms it)
         self.restarts = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="supervisor", daemon=True)
@@ -111,6 +114,12 @@ class Supervisor:
                     retry_at[d] = time.monotonic() + (0.0 if self._restart(d) else self.backoff)
 
     def _restart(self, driver: Driver) -> bool:
+        with self.locks.get(driver, contextlib.nullcontext()):
+            if driver.state is not State.ERROR:  # recovered meanwhile (a re-armed watchdog)
+                return True
+            return self._restart_locked(driver)
+
+    def _restart_locked(self, driver: Driver) -> bool:
         self.on_error(driver.name, driver.error or "failed")
         try:
             driver.configure()

@@ -217,7 +217,11 @@ class ControlTask:
         else:
             self._set_mode("run")
             u = self.safety.filter(self._plan, obs.angle, obs.velocity)
-        self.robot.write(u)
+        try:
+            self.robot.write(u)
+        except BusFault as exc:
+            self._set_mode("error", f"servo bus: {exc}")
+            self.counters.error_ticks += 1
         self._applied = u
         return u
 

@@ -11,6 +11,7 @@ observation means the same on either clock.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -136,21 +137,33 @@ class DriverRobot:
         )
 
     def _read_bus(self, bus):
-        if bus.state is not State.ACTIVE:
-            raise BusFault(f"servo bus {bus.state.value}: {bus.error or 'restarting'}")
+        lock = self.devices.bus_lock  # the supervisor restarts a failed bus under it: never wait for that
+        if not lock.acquire(blocking=False):
+            raise BusFault(f"servo bus restarting: {bus.error or 'after an error'}")
+        with contextlib.ExitStack() as held:
+            held.callback(lock.release)
+            if bus.state is not State.ACTIVE:
+                raise BusFault(f"servo bus {bus.state.value}: {bus.error or 'restarting'}")
+            try:
+                try:
+                    return bus.read(), time.monotonic()
+                except WatchdogExpired:  # a stalled loop let the servos stop themselves: re-arm at once
+                    self.watchdog_expiries += 1
+                    bus.rearm()
+                    return bus.read(), time.monotonic()
+            except DriverError as exc:
+                if bus.state is not State.ERROR:
+                    bus.fail(str(exc))
+                raise BusFault(str(exc), torque_lost=isinstance(exc, TorqueDisabled)) from exc
+
+    def write(self, u: np.ndarray) -> None:
+        bus = self.devices.bus
         try:
-            return bus.read(), time.monotonic()
-        except WatchdogExpired:  # the loop stalled past the Bus Watchdog: the servos stopped themselves
-            self.watchdog_expiries += 1
-            bus.rearm()
-            return bus.read(), time.monotonic()
+            bus.write(u)
         except DriverError as exc:
             if bus.state is not State.ERROR:
                 bus.fail(str(exc))
-            raise BusFault(str(exc), torque_lost=isinstance(exc, TorqueDisabled)) from exc
-
-    def write(self, u: np.ndarray) -> None:
-        self.devices.bus.write(u)
+            raise BusFault(str(exc)) from exc
 
 
 class WorldRobot:
