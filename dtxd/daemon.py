@@ -321,7 +321,8 @@ def running_in_thread(daemon: Daemon, start_timeout: float = 120.0):
     thread = threading.Thread(target=serve, name="dtxd-daemon", daemon=True)
     thread.start()
     deadline = time.monotonic() + start_timeout
-    while daemon.mode == "starting" and not errors and time.monotonic() < deadline:
+    # Safe mode is what the first ticks may see while the sensors catch up after the start.
+    while daemon.mode in ("starting", "safe") and not errors and time.monotonic() < deadline:
         time.sleep(0.05)
     try:
         if daemon.mode in ("starting", "stopped"):
