@@ -21,6 +21,7 @@ BENCHMARKS = (
     "eval_wall",
     "target_timing",
     "daemon_soak",
+    "fault_suite",
 )
 
 

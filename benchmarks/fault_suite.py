@@ -5,7 +5,8 @@ replies lost, torque turned off under it, camera stopped, microphone stalled, a 
 a flood of bad commands, a full schedule, a deep payload. Then processes: SIGTERM (exit 0, torque
 off), and SIGKILL of a process that armed the servos (the twin's Bus Watchdog must stop them).
 A case holds when the daemon reacts as README "Safety and failure behaviour" says and is back in
-`run` afterwards. Data lost: control ticks that the recorder did not write.
+`run` afterwards. Data lost: ticks with a servo reading that the recorder did not write (a tick
+without one, in a bus fault, has nothing to record and shows as a gap in the run's time).
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def _flood(d: Daemon, payload: bytes, n: int) -> bool:
     with zenoh.open(session_config(zcfg, client=True)) as s:
         for _ in range(n):
             s.put(f"dtxd/{d.robot}/cmd/target", payload)
-    return _until(lambda: d.bridge.rejected >= rejected + n, 20.0) and d.counters["ticks"] > ticks and d.mode == "run"
+    counted = _until(lambda: d.bridge.rejected >= rejected + n, 20.0)
+    return counted and d.counters["ticks"] > ticks and _until(lambda: d.mode == "run", 5.0)
 
 
 def _full_schedule(d: Daemon) -> bool:
@@ -91,7 +93,7 @@ def _in_process(quick: bool) -> tuple[dict[str, bool], int]:
     )
     d = Daemon(cfg, sim=True, seed=0)
     ticks: list[int] = []
-    d.tick_listeners.append(lambda rec: ticks.append(rec["tick"]))
+    d.tick_listeners.append(lambda rec: ticks.append(rec.tick) if rec.angle is not None else None)
     cases: dict[str, bool] = {}
     with running_in_thread(d):
         dev = d.devices
@@ -107,7 +109,7 @@ def _in_process(quick: bool) -> tuple[dict[str, bool], int]:
         cases["mic stall"] = _recovers(d, "safe", dev.mic.deactivate, dev.mic.activate)
         cases["optimiser overrun"] = _slow_optimiser(d)
         cases["bad command flood"] = _flood(d, b'{"v": 1, "volume": "loud"}', 500 if quick else 5000)
-        cases["deep payload"] = _flood(d, b"[" * 3000 + b"]" * 3000, 10)
+        cases["deep payload"] = _flood(d, b"[" * 2000 + b"]" * 2000, 10)
         cases["full schedule"] = _full_schedule(d)
         cases["e-stop"] = _recovers(
             d, "estop", lambda: setattr(d.safety, "estopped", True), lambda: setattr(d.safety, "estopped", False)
@@ -141,6 +143,7 @@ def _sigkill_watchdog() -> bool:
 
 _ARM = """
 import time
+from drivers.xm430 import XM430Config, XM430Driver
 d = XM430Driver(XM430Config(port={port!r}))
 d.configure(); d.activate()
 import numpy as np

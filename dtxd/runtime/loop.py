@@ -13,6 +13,7 @@ than burst. Every tick emits one `TickRecord` to the listeners, whatever the mod
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -26,6 +27,8 @@ from dtxd.dtxnet.control import ControlStep, NonFiniteError
 from dtxd.runtime.robot import BusFault, Observation, Robot
 from dtxd.safety import Safety, excursion
 from dtxd.timeline import Pattern, Timeline, next_horizon
+
+log = logging.getLogger(__name__)
 
 
 class Controller(Protocol):
@@ -129,6 +132,7 @@ class Counters:
     safe_ticks: int = 0
     error_ticks: int = 0
     worst_excursion_rad: float = 0.0
+    listener_errors: int = 0
 
 
 @dataclass
@@ -188,7 +192,12 @@ class ControlTask:
         record = self._record(k, t, obs, u, horizon, result, started, deadline, sensor_to_command)
         self.last = record
         for listener in self.listeners:
-            listener(record, obs)
+            try:
+                listener(record, obs)
+            except Exception:  # a faulty consumer (a recorder, a plot) must never stop the arm's control
+                self.counters.listener_errors += 1
+                if self.counters.listener_errors == 1:
+                    log.exception("a tick listener failed (counted from now on in listener_errors)")
         return record
 
     def _write(self, obs: Observation | None, fault: BusFault | None) -> np.ndarray:
