@@ -18,6 +18,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from dtxd.config import Config
 from dtxd.daemon import Daemon, running_in_thread
@@ -206,6 +207,7 @@ def evaluate(
 ) -> list[dict]:
     """Every controller under every target generation and seed; writes the table, JSON and plots."""
     out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.daemon.threads)  # as in the daemon; more threads only spin on this machine
     oracle = oracle or OracleConfig(seed=seeds[0])
     if "oracle" in controllers:
         oracle.check(cfg.control)  # before the other runs, not after them

@@ -206,7 +206,10 @@ class ControlTask:
         hold = self.safety.safe_command(motors)
         if fault is not None:
             if fault.torque_lost:  # someone turned torque off on purpose: a person must clear it
-                self.safety.estopped = True
+                try:
+                    self.safety.estopped = True
+                except OSError as exc:  # engaged in memory all the same; only the file failed
+                    log.error("e-stop file %s: %s", self.safety.latch.path, exc)
             self._set_mode("error", f"servo bus: {fault}")
             self.counters.error_ticks += 1
             return hold
