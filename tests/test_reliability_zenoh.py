@@ -12,7 +12,6 @@ import io
 import json
 import logging
 import re
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -25,15 +24,10 @@ import dtxd.bridge as bridge_mod
 from dtxd.bridge import Bridge, ZenohConfig, dumps, session_config
 from dtxd.client import ClientError, watch
 from dtxd.commands import parse_estop, parse_pattern, parse_target
+from tests.loopback import free_port, wait_for
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
 TIMEOUT = 3.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _strict(payload: bytes) -> dict:
@@ -43,15 +37,6 @@ def _strict(payload: bytes) -> dict:
         raise ValueError(f"not JSON: {name}")
 
     return json.loads(payload, parse_constant=refuse)
-
-
-def _wait(cond: Callable[[], bool], seconds: float = 10.0) -> bool:
-    deadline = time.monotonic() + seconds
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
 
 
 def _on_loop(loop: asyncio.AbstractEventLoop, fn: Callable, *args):
@@ -105,7 +90,7 @@ class Served:
 
     def __init__(self, loop: asyncio.AbstractEventLoop, handlers: dict | None = None) -> None:
         self.loop = loop
-        self.cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",))
+        self.cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",))
         self.done: list = []
         status = {"robot": "sim", "mode": "run", "peak": float("nan")}
         self.bridge = Bridge(self.cfg, "sim", loop, handlers or _handlers(self.done), lambda: status)
@@ -159,14 +144,14 @@ def test_watch_prints_only_lines_it_formats_and_ends_when_the_daemon_goes(served
 
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
-    assert _wait(lambda: "watching dtxd/sim" in out.getvalue())
+    assert wait_for(lambda: "watching dtxd/sim" in out.getvalue())
     time.sleep(0.5)  # the client's subscriptions reach the bridge
     for k in range(5):
         served.bridge.publish("state", _state(k))
         served.bridge.publish("control", _control(k))
         time.sleep(0.02)
     served.bridge.publish("event/hit", {"time": time.time(), "volume": 1.25, "band_peak": 0.3, "tick": 4})
-    assert _wait(lambda: out.getvalue().count("\ntick ") == 5 and "HIT volume 1.25" in out.getvalue())
+    assert wait_for(lambda: out.getvalue().count("\ntick ") == 5 and "HIT volume 1.25" in out.getvalue())
 
     started = time.monotonic()
     served.close()  # the daemon goes: its liveliness token is withdrawn
@@ -190,7 +175,7 @@ def test_watch_of_a_robot_that_is_not_there_says_so(served) -> None:
 
 # -- b: a second daemon on a bound port --------------------------------------------------------------------
 def test_a_bridge_on_a_port_another_session_holds_fails_with_one_line_naming_it(loop) -> None:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = ZenohConfig(listen=(endpoint,))
     with zenoh.open(session_config(cfg)) as first:
         second = Bridge(cfg, "sim", loop, _handlers([]), dict)
@@ -204,7 +189,7 @@ def test_a_bridge_on_a_port_another_session_holds_fails_with_one_line_naming_it(
 
 
 def test_any_zenoh_error_in_open_is_a_bridge_error(loop) -> None:
-    nobody = f"tcp/127.0.0.1:{_free_port()}"
+    nobody = f"tcp/127.0.0.1:{free_port()}"
     cfg = ZenohConfig(mode="client", listen=(), connect=(nobody,))  # a client fails at once when nobody listens
     with pytest.raises(RuntimeError) as err:
         Bridge(cfg, "sim", loop, _handlers([]), dict).open()
@@ -226,7 +211,7 @@ def test_the_locked_config_with_a_missing_user_file_names_it(tmp_path: Path, loo
     users = tmp_path / "zenoh-users.txt"  # not written
     conf = tmp_path / "zenoh.json5"
     conf.write_text(LOCKED.read_text().replace("/etc/dtxd/zenoh-users.txt", str(users)))
-    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), config_file=str(conf))
+    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",), config_file=str(conf))
     message = _one_line_error(cfg)
     assert str(users) in message and "No such file" in message
     with pytest.raises(bridge_mod.BridgeError, match=re.escape(str(users))):
@@ -274,7 +259,7 @@ def test_a_deeply_nested_command_is_refused_by_name(served) -> None:
         assert reply.err is not None
         assert "nests too deeply" in _strict(reply.err.payload.to_bytes())["error"]
         s.put("dtxd/sim/cmd/target", DEEP)
-        assert _wait(lambda: len(errors) == 1, 5)
+        assert wait_for(lambda: len(errors) == 1, 5)
     assert "nests too deeply" in errors[0]["error"] and errors[0]["key"] == "dtxd/sim/cmd/target"
     assert served.bridge.rejected == 2 and served.done == []
 
@@ -309,7 +294,7 @@ def test_a_handler_that_fails_on_every_command_logs_one_traceback(loop, caplog) 
                 s.put("dtxd/sim/cmd/target", b"{}", congestion_control=zenoh.CongestionControl.BLOCK)
             (reply,) = list(s.get("dtxd/sim/cmd/target", payload=b"{}", timeout=TIMEOUT))
             assert "internal error" in _strict(reply.err.payload.to_bytes())["error"]
-            assert _wait(lambda: served.bridge.rejected == n + 1)
+            assert wait_for(lambda: served.bridge.rejected == n + 1)
     finally:
         served.close()  # says what it held back
     records = _lines(caplog)
@@ -332,11 +317,11 @@ def test_a_flood_of_bad_puts_is_counted_and_published_but_logged_once_a_second(s
                 b'{"v": 1, "volume": 9, "in": 1}',
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
-        assert _wait(lambda: served.bridge.rejected == n, 30)
+        assert wait_for(lambda: served.bridge.rejected == n, 30)
         took = time.monotonic() - started
-        assert _wait(lambda: len(errors) == n, 10), f"{len(errors)} of {n} rejections published on error"
+        assert wait_for(lambda: len(errors) == n, 10), f"{len(errors)} of {n} rejections published on error"
         # The last summary comes a second after the flood at most.
-        assert _wait(lambda: _accounted(_lines(caplog), "dropped a bad put", r"dropped ([\d,]+) more") == n, 3)
+        assert wait_for(lambda: _accounted(_lines(caplog), "dropped a bad put", r"dropped ([\d,]+) more") == n, 3)
     records = _lines(caplog)
     assert len(records) <= 2 + took / bridge_mod.LOG_EVERY, [r.getMessage() for r in records]
     assert re.search(r"dropped [\d,]+ more bad puts on dtxd/sim/cmd/target in the last \d", records[-1].getMessage())
@@ -369,7 +354,7 @@ def test_every_payload_on_every_key_is_strict_json_with_schema_1(served) -> None
         replies = [*s.get("dtxd/sim/status", timeout=TIMEOUT)]
         replies += [*s.get("dtxd/sim/cmd/target", payload=dumps({"volume": 1, "in": 1}), timeout=TIMEOUT)]
         replies += [*s.get("dtxd/sim/cmd/target", payload=dumps({"volume": nan, "in": 1}), timeout=TIMEOUT)]
-        assert _wait(lambda: sum(map(len, got.values())) >= 3 + 3 + 1 + 2)
+        assert wait_for(lambda: sum(map(len, got.values())) >= 3 + 3 + 1 + 2)
     keys = {"dtxd/sim/state", "dtxd/sim/control", "dtxd/sim/event/hit", "dtxd/sim/error"}
     assert set(got) >= keys
     for key, payloads in got.items():

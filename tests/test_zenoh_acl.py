@@ -10,7 +10,6 @@ import asyncio
 import concurrent.futures
 import io
 import json
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -22,25 +21,11 @@ import zenoh
 from dtxd.bridge import Bridge, ZenohConfig, dumps, session_config
 from dtxd.client import watch
 from dtxd.commands import parse_pattern, parse_target
+from tests.loopback import free_port, wait_for
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
 USERS = {"operator": "op-secret", "viewer": "view-secret", "dtxd": "daemon-secret"}
 TELEMETRY = ("state", "control", "event/hit", "error")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait(cond: Callable[[], bool], seconds: float = 5.0) -> bool:
-    deadline = time.monotonic() + seconds
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)
-    return True
 
 
 def _on_loop(loop: asyncio.AbstractEventLoop, fn: Callable) -> None:
@@ -75,7 +60,7 @@ def daemon_side(tmp_path: Path):
     users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
     conf = tmp_path / "zenoh.json5"
     conf.write_text(LOCKED.read_text().replace("/etc/dtxd/zenoh-users.txt", str(users)))
-    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{_free_port()}",), config_file=str(conf))
+    cfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",), config_file=str(conf))
     received: list[object] = []
 
     def target(payload: bytes) -> dict:
@@ -129,7 +114,7 @@ def test_only_the_operator_puts_commands_and_everyone_reads_telemetry(daemon_sid
     assert received == [] and bridge.rejected == 0  # its put was dropped by the ACL
     with _client(cfg, "operator", USERS["operator"]) as operator:
         assert _put_and_watch(operator, b'{"v": 1, "volume": 2, "in": 1}') > 5
-        assert _wait(lambda: len(received) == 1)
+        assert wait_for(lambda: len(received) == 1, 5.0)
         assert received[0].volume == 2.0
         # ... and gets commands, with the daemon's reply.
         (reply,) = list(operator.get("dtxd/sim/cmd/pattern", payload=dumps({"pattern": "off"}), timeout=3.0))
