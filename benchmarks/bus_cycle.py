@@ -7,7 +7,8 @@ import time
 import numpy as np
 
 from drivers.xm430 import XM430Config, XM430Driver
-from sim.dxl_twin import BusPhysics, DxlBusTwin
+from sim.dxl_bus import DxlBusTwin
+from sim.rig import BusPhysics
 from sim.world import World
 
 CYCLES = 2000

@@ -27,7 +27,7 @@ from dtxd.bridge import ZenohConfig, session_config
 from dtxd.config import Config, DaemonConfig
 from dtxd.daemon import Daemon, running_in_thread
 from dtxd.dataset import open_run
-from sim.dxl_twin import DxlBusTwin
+from sim.dxl_bus import DxlBusTwin
 
 PORT = 27447
 

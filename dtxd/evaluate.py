@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import cv2
@@ -73,6 +75,7 @@ def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle,
         controller = _baseline(name, cfg, seed) or DTXNet(
             DTXNetController(Checkpoint(_model(models, name)), cfg.control)
         )
+    robot.render = controller.needs_image or frames is not None
     task = ControlTask(
         robot,
         controller,
@@ -146,9 +149,9 @@ def calibration_for(cfg: Config, models: Path, name: str) -> SoundCalibration:
     return cfg.sound.calibration() or Checkpoint(_model(models, name)).calibration
 
 
-def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool) -> dict:
-    """One controller under one target generation and seed: its scores and per-tick series."""
-    frames: list | None = [] if (name, targets) in STRIP_FOR else None
+def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, film: bool = False) -> dict:
+    """One controller under one target generation and seed: its scores, per-tick series and, if `film`, frames."""
+    frames: list | None = [] if film else None
     if lockstep:
         calibration = calibration_for(cfg, models, name)
         records = run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames)
@@ -174,6 +177,44 @@ def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool) -
         "series": series,
         "_frames": frames or [],
     }
+
+
+def _timed(args: tuple, film: bool, threads: int) -> dict:
+    """run_one on one torch thread, as in the daemon (more threads only spin on a small machine), timed."""
+    torch.set_num_threads(threads)
+    t0 = time.monotonic()
+    r = run_one(*args, film=film)
+    r["wall_s"] = time.monotonic() - t0
+    return r
+
+
+def _report(i: int, n: int, r: dict) -> None:
+    print(
+        f"eval [{i}/{n}] {r['controller']} under {r['targets']} targets, seed {r['seed']}: score {r['score']:.4f}  "
+        f"F1 {r['f1']:.2f}  hits {r['n_hits']}  targets {r['n_targets']}  ({r['wall_s']:.1f} s)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def _run_all(todo: list[tuple], films: list[bool], jobs: int, threads: int) -> list[dict]:
+    """The results of every run, in order; with jobs > 1 in a pool of fresh processes, costliest first."""
+    if jobs == 1:
+        results = []
+        for i, (args, film) in enumerate(zip(todo, films, strict=True), 1):
+            results.append(_timed(args, film, threads))
+            _report(i, len(todo), results[-1])
+        return results
+    cost = {"oracle": 0, **{t: 1 if t[0] != "1" else 2 for t in TYPES}}  # the oracle and image types are slowest
+    order = sorted(range(len(todo)), key=lambda k: cost.get(todo[k][1], 3))
+    done: dict[int, dict] = {}
+    # spawn, not fork: the parent may hold an OpenGL context and torch's threads
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_timed, todo[k], films[k], threads): k for k in order}
+        for i, future in enumerate(as_completed(futures), 1):
+            done[futures[future]] = future.result()
+            _report(i, len(todo), done[futures[future]])
+    return [done[k] for k in range(len(todo))]
 
 
 def summarise(results: list[dict]) -> list[dict]:
@@ -204,27 +245,26 @@ def evaluate(
     models: Path,
     oracle: OracleConfig | None = None,
     lockstep: bool = False,
+    jobs: int = 1,
 ) -> list[dict]:
-    """Every controller under every target generation and seed; writes the table, JSON and plots."""
+    """Every controller under every target generation and seed; writes the table, JSON and plots.
+
+    `jobs` > 1 runs that many lockstep runs side by side, in processes of their own: a lockstep
+    run does not depend on the machine's load, so its numbers are the same either way.
+    """
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(cfg.daemon.threads)  # as in the daemon; more threads only spin on this machine
+    if jobs < 1 or (jobs > 1 and not lockstep):
+        raise ValueError(f"--jobs must be 1 in real time (runs would load each other) and >= 1, got {jobs}")
     oracle = oracle or OracleConfig(seed=seeds[0])
     if "oracle" in controllers:
         oracle.check(cfg.control)  # before the other runs, not after them
         if not lockstep:
             raise ValueError("the oracle plans on the world itself: run it with --lockstep")
-    results, started = [], time.monotonic()
+    started = time.monotonic()
     runs = [(c, g, s) for g in targets for c in controllers for s in seeds]
-    for i, (c, g, s) in enumerate(runs, 1):
-        print(
-            f"eval [{i}/{len(runs)}] {c} under {g} targets, seed {s}, {minutes:g} min ...", file=sys.stderr, flush=True
-        )
-        t0 = time.monotonic()
-        r = run_one(cfg, c, g, minutes * 60.0, s, models, dataclasses.replace(oracle, seed=s), lockstep)
-        r["wall_s"] = time.monotonic() - t0
-        summary = f"score {r['score']:.4f}  F1 {r['f1']:.2f}  hits {r['n_hits']}  targets {r['n_targets']}"
-        print(f"  {summary}  ({r['wall_s']:.1f} s)", file=sys.stderr)
-        results.append(r)
+    todo = [(cfg, c, g, minutes * 60.0, s, models, dataclasses.replace(oracle, seed=s), lockstep) for c, g, s in runs]
+    films = [(c, g) in STRIP_FOR and s == seeds[0] for c, g, s in runs]  # the strips show the first seed only
+    results = _run_all(todo, films, jobs, cfg.daemon.threads)
     rows = summarise(results)
     (out / "results.md").write_text(table(rows))
     plots(rows, results, out)
@@ -236,6 +276,7 @@ def evaluate(
         "minutes": minutes,
         "clock": "lockstep" if lockstep else "real time",
         "wall_s": time.monotonic() - started,
+        "jobs": jobs,
         "wall_s_by_controller": {c: sum(r["wall_s"] for r in results if r["controller"] == c) for c in controllers},
         "oracle": dataclasses.asdict(oracle),
         "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=list)),

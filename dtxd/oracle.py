@@ -65,22 +65,34 @@ class Oracle:
         self.control, self.calibration, self.window, self.config = control, calibration, window, config
         # The rollouts pass each command through the same safety layer as the real ones.
         self._safety = Safety(safety)
-        self._sim = World(world.params)
+        self._sim, self._base = World(world.params), World(world.params)
         self._rng = np.random.default_rng(config.seed)
         c = control
         self._levels = np.linspace(c.u_min, c.u_max, c.N1 - 1)
         self._previous = np.zeros((c.T_control, 2))
 
-    def predict(self, world: World, audio: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """o(1..T) of the sequence u (T, motors) from the world's state, and the final angles.
+    def _first_step(self, world: World, audio: np.ndarray, u0: np.ndarray) -> tuple[np.ndarray, float]:
+        """Step the base copy of `world` through u(0), the command already applied; the heard window and o(1).
 
-        `audio` is what the microphone heard up to now.
+        Every candidate starts with u(0), so its step is simulated once a round, not per candidate.
         """
-        sim, fs = self._sim, world.params.sound.sample_rate
-        sim.copy_from(world)
-        heard, o = audio[-self.window :], np.zeros(len(u))
-        for i, u_i in enumerate(u):
-            sim.step(u_i if i == 0 else self._safety.filter(u_i, *_angle_velocity(sim)))
+        base = self._base
+        base.copy_from(world)
+        base.step(u0)
+        heard = np.concatenate([audio[-self.window :], base.pull_audio()])[-self.window :]
+        return heard, self.calibration.task_state(band_peak(heard, world.params.sound.sample_rate))
+
+    def predict(self, heard: np.ndarray, o_first: float, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """o(1..T) of the sequence u (T, motors), and the final angles, from the base copy after u(0).
+
+        `heard` and `o_first` are what `_first_step` returned.
+        """
+        sim, fs = self._sim, self._base.params.sound.sample_rate
+        sim.copy_from(self._base)
+        o = np.zeros(len(u))
+        o[0] = o_first
+        for i in range(1, len(u)):
+            sim.step(self._safety.filter(u[i], *_angle_velocity(sim)))
             heard = np.concatenate([heard, sim.pull_audio()])[-self.window :]
             o[i] = self.calibration.task_state(band_peak(heard, fs))
         return o, sim.joint_state().angle
@@ -124,22 +136,23 @@ class Oracle:
                 self._switches(u0, first - first // 3),
             ]
         )
-        best_u, best_o, best_loss = self._best(world, audio, batch, target)
+        after_u0 = self._first_step(world, audio, u0)
+        best_u, best_o, best_loss = self._best(after_u0, batch, target)
         retimed = self._retimed(best_u)
         second = np.concatenate(
             [retimed, self._candidates(u0, cfg.samples - len(batch) - len(retimed), best_u, cfg.sigma / 2)]
         )
-        u, o, loss = self._best(world, audio, second, target)
+        u, o, loss = self._best(after_u0, second, target)
         if loss < best_loss:
             best_u, best_o, best_loss = u, o, loss
         self._previous = best_u
         return ControlStep(best_u[1].copy(), best_u.copy(), best_o, best_loss, 0.0, batch, second)
 
-    def _best(self, world: World, audio: np.ndarray, batch: np.ndarray, target: np.ndarray):
+    def _best(self, after_u0: tuple[np.ndarray, float], batch: np.ndarray, target: np.ndarray):
         """The sequence of `batch` with the lowest cost (L_control + the ready term), its o and cost."""
         losses, outs = [], []
         for u in batch:
-            o, angle = self.predict(world, audio, u)
+            o, angle = self.predict(*after_u0, u)
             outs.append(o)
             losses.append(control_loss(target, o, self.control.alpha) + self.config.ready * float(angle @ angle))
         k = int(np.argmin(losses))

@@ -4,7 +4,8 @@
 as to the hardware: the servo bus on `rig.bus.port`, the camera as `rig.camera.device`, the
 microphone as the ALSA device `rig.mic.device_name`. `run_realtime` advances the world at
 wall-clock pace in a thread of its own: physics and servo loop at 150 Hz, a camera frame at
-the camera's rate, and the audio as it is produced.
+the camera's rate, and the audio as it is produced. `BusPhysics` couples the servo bus to the
+world, and `run_paced` is the one real-time loop (`python -m sim.dxl_twin` runs it too).
 """
 
 from __future__ import annotations
@@ -12,14 +13,68 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
-from sim.dxl_twin import BusPhysics, DxlBusTwin
+from sim.dxl_bus import DxlBusTwin
 from sim.mic_twin import MicTwin
 from sim.params import WorldParams
 from sim.rs_twin import RealSenseTwin
-from sim.world import World
+from sim.world import MOTORS, World
 
 log = logging.getLogger(__name__)
+
+
+class BusPhysics:
+    """Couples the bus to the world: servo torques in, motor-side joint state out."""
+
+    CHUNK = 4  # physics substeps per servo-loop update: 150 Hz for the position PID
+
+    def __init__(self, world: World, bus: DxlBusTwin) -> None:
+        if len(bus.servos) < len(MOTORS):
+            raise ValueError(f"the world has {len(MOTORS)} motors, the bus only {len(bus.servos)} servos")
+        self.world = world
+        self.bus = bus
+        self.sense()
+
+    def sense(self) -> None:
+        """Copy the world's motor-side state into the first servos' present values."""
+        js = self.world.joint_state()
+        self.bus.sense(js.angle, js.velocity, js.torque)
+
+    def advance(self, substeps: int) -> None:
+        """Step the world `substeps` physics steps, refreshing servo torques every CHUNK."""
+        dt = self.world.params.timestep
+        done = 0
+        while done < substeps:
+            n = min(self.CHUNK, substeps - done)
+            torque = self.bus.torques(self.world.joint_state().velocity, n * dt)
+            self.world.step(torque, substeps=n)
+            self.sense()
+            done += n
+
+
+def run_paced(
+    step: Callable[[], None],
+    period: float,
+    stop: threading.Event,
+    max_lag: float,
+    on_skip: Callable[[], None] = lambda: None,
+) -> None:
+    """Call `step` once every `period` s of wall-clock time until `stop` is set.
+
+    When a step ends more than `max_lag` s behind the clock (the machine stalled), the schedule
+    restarts from now, and `on_skip` is called, rather than catching up in a burst of steps.
+    """
+    deadline = time.monotonic()
+    while not stop.is_set():
+        step()
+        deadline += period
+        lag = time.monotonic() - deadline
+        if lag > max_lag:
+            on_skip()
+            deadline = time.monotonic()
+        elif lag < 0:
+            stop.wait(-lag)
 
 
 class TwinRig:
@@ -59,22 +114,21 @@ class TwinRig:
         chunk = BusPhysics.CHUNK
         dt = chunk * self.world.params.timestep
         per_frame = max(1, round(1.0 / (self.camera_fps * dt)))
-        deadline = time.monotonic()
         k = 0
+
+        def step() -> None:
+            nonlocal k
+            self.physics.advance(chunk)
+            self.mic.write(self.world.pull_audio())
+            k += 1
+            if k % per_frame == 0:
+                self.camera.push(self.world.render(), self.world.time)
+
+        def skipped() -> None:
+            self.overruns += 1
+
         try:
-            while not self._stop.is_set():
-                self.physics.advance(chunk)
-                self.mic.write(self.world.pull_audio())
-                k += 1
-                if k % per_frame == 0:
-                    self.camera.push(self.world.render(), self.world.time)
-                deadline += dt
-                lag = time.monotonic() - deadline
-                if lag > per_frame * dt:  # stalled by more than a frame: skip ahead, do not burst
-                    self.overruns += 1
-                    deadline = time.monotonic()
-                elif lag < 0:
-                    self._stop.wait(-lag)
+            run_paced(step, dt, self._stop, max_lag=per_frame * dt, on_skip=skipped)
         except BaseException as exc:  # reported through .error; the drivers then go stale
             log.exception("twin rig stopped")
             self.error = exc

@@ -9,7 +9,7 @@ import time
 import pytest
 
 from sim import dxl_protocol as p
-from sim.dxl_twin import DxlBusTwin
+from sim.dxl_bus import DxlBusTwin
 
 
 @pytest.mark.parametrize(

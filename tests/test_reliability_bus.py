@@ -19,10 +19,11 @@ from pathlib import Path
 import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
-import drivers.xm430 as xm430
 from drivers.base import DeviceNotFound, DriverError, HardwareFault, State
 from drivers.xm430 import XM430Config, XM430Driver
-from sim.dxl_twin import BusPhysics, DxlBusTwin
+from drivers.xm430_port import scan
+from sim.dxl_bus import DxlBusTwin
+from sim.rig import BusPhysics
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -148,11 +149,11 @@ def test_a_killed_owner_releases_the_port(bus) -> None:
     try:
         assert _line(holder) == "armed"
         with pytest.raises(DriverError, match="in use"):
-            xm430.scan([bus.port], (1_000_000,))
+            scan([bus.port], (1_000_000,))
     finally:
         holder.kill()
         holder.wait(timeout=10)
-    (found,) = xm430.scan([bus.port], (1_000_000,))
+    (found,) = scan([bus.port], (1_000_000,))
     assert found.servos == {1: 1030, 2: 1030}
 
 
@@ -213,7 +214,7 @@ def test_torque_disabled_is_raised_by_the_async_read_the_daemon_uses(bus, driver
 # -- item 12: scan and the twin's CLI ---------------------------------------------------------
 def test_scan_of_a_port_that_cannot_be_opened_names_it_and_the_os_reason() -> None:
     with pytest.raises(DeviceNotFound, match="/dev/ttyUSB-nonexistent: No such file or directory"):
-        xm430.scan(["/dev/ttyUSB-nonexistent"], (1_000_000,))
+        scan(["/dev/ttyUSB-nonexistent"], (1_000_000,))
 
 
 def test_dtxd_scan_of_a_missing_port_exits_2_with_one_error_line() -> None:

@@ -12,9 +12,11 @@ import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
 from drivers.base import CommError, DeviceNotFound, HardwareFault, State
-from drivers.xm430 import WatchdogExpired, XM430Config, XM430Driver, scan
-from sim.dxl_twin import BusPhysics, DxlBusTwin
+from drivers.xm430 import WatchdogExpired, XM430Config, XM430Driver
+from drivers.xm430_port import scan
+from sim.dxl_bus import DxlBusTwin
 from sim.params import WorldParams
+from sim.rig import BusPhysics
 from sim.world import World
 
 KT, UNIT = 3.0 / 2.3, 2.69e-3

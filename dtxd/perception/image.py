@@ -46,7 +46,11 @@ def _grey(frame: np.ndarray, size: int) -> np.ndarray:
 
 def silhouette(frame: np.ndarray, background: np.ndarray, config: ImageConfig) -> np.ndarray:
     """The arm's binary mask (size x size uint8, 0 or 1) from an RGB frame and the empty scene."""
-    diff = cv2.absdiff(_grey(frame, config.size), _grey(background, config.size))
+    return _silhouette(frame, _grey(background, config.size), config)
+
+
+def _silhouette(frame: np.ndarray, background_grey: np.ndarray, config: ImageConfig) -> np.ndarray:
+    diff = cv2.absdiff(_grey(frame, config.size), background_grey)
     blurred = cv2.GaussianBlur(diff, (config.blur, config.blur), 0)
     _, mask = cv2.threshold(blurred, config.threshold, 1, cv2.THRESH_BINARY)
     kernel = np.ones((config.morph, config.morph), np.uint8)
@@ -69,11 +73,12 @@ class ImagePipeline:
     def __init__(self, background: np.ndarray, config: ImageConfig | None = None) -> None:
         self.config = config or ImageConfig()
         self.background = background
+        self._background_grey = _grey(background, self.config.size)  # once: the scene does not change
         self._previous: np.ndarray | None = None
 
     def __call__(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The mask (uint8) and the flow (2 x size x size float32) of this frame."""
-        mask = silhouette(frame, self.background, self.config)
+        mask = _silhouette(frame, self._background_grey, self.config)
         prev = mask if self._previous is None else self._previous
         self._previous = mask
         return mask, flow(prev, mask, self.config)

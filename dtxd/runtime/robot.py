@@ -170,11 +170,15 @@ class WorldRobot:
     """The MuJoCo world in lockstep: a command written at one tick is applied until the next is read.
 
     `read(t)` first advances the world to t with the pending command, so that the controller's
-    update sees the world at t with u_opt(i=0) still to be applied, as in real time.
+    update sees the world at t with u_opt(i=0) still to be applied, as in real time. With
+    `render` off the camera is skipped (no image, mask or flow): most of a tick's cost for a
+    controller that plans on joints alone.
     """
 
-    def __init__(self, world, image: ImageConfig, calibration: SoundCalibration | None, window: int) -> None:
-        self.world, self.window = world, window
+    def __init__(
+        self, world, image: ImageConfig, calibration: SoundCalibration | None, window: int, render: bool = True
+    ) -> None:
+        self.world, self.window, self.render = world, window, render
         self.motors = 2
         self.period = 1.0 / world.params.control_rate
         self.background = world.render_background()
@@ -187,8 +191,9 @@ class WorldRobot:
             self.world.step(self.pending)
             self.audio = np.concatenate([self.audio, self.world.pull_audio()])[-self.window :]
         js = self.world.joint_state()
-        image = self.world.render()
-        self._perception.frame(image)
+        image = self.world.render() if self.render else None
+        if image is not None:
+            self._perception.frame(image)
         v, o = self._perception.sound(self.audio)
         return Observation(
             t=t,

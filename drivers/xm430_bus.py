@@ -1,0 +1,170 @@
+"""Transactions on one XM430 bus: bounded retries, status error bytes, the cycle's sync read and write.
+
+`XM430Bus` is used from one thread only (the driver's bus thread): dynamixel-sdk busy-waits and
+its port lock is a plain flag. Each transaction is retried a bounded number of times on a
+timeout or a corrupt packet; a servo's error byte is raised as it is, without a retry.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NoReturn, TypeVar
+
+from dynamixel_sdk import COMM_SUCCESS, GroupSyncWrite, PacketHandler
+
+from drivers.base import CommError, DriverError, HardwareFault
+from drivers.xm430_port import ExclusivePortHandler, open_port
+from drivers.xm430_table import (
+    ADDR_GOAL_CURRENT,
+    ADDR_HARDWARE_ERROR,
+    ADDR_STATE,
+    ALERT_BIT,
+    PACKET_ERRORS,
+    STATE_LEN,
+    hardware_error_meaning,
+)
+
+R = TypeVar("R")
+
+
+class XM430Bus:
+    """One Protocol 2.0 port and its servos: open/close, retried transactions, the counters."""
+
+    def __init__(self, port: str, baudrate: int, ids: tuple[int, ...], retries: int) -> None:
+        self.port_name = port
+        self.baudrate = baudrate
+        self.ids = ids
+        self.retries = retries
+        self._port: ExclusivePortHandler | None = None
+        self._ph = PacketHandler(2.0)
+        self._writer: GroupSyncWrite | None = None
+        self.retried = 0  # transactions that needed a retry
+        self.comm_errors = 0  # transactions that failed after all retries
+
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
+    def open(self) -> None:
+        """Open and lock the port (DeviceNotFound, PortInUse)."""
+        self._port = open_port(self.port_name, self.baudrate)
+        self._writer = GroupSyncWrite(self._port, self._ph, ADDR_GOAL_CURRENT, 2)
+
+    def close(self) -> None:
+        if self._port is not None:
+            self._port.closePort()
+            self._port = None
+
+    # -- the cycle -------------------------------------------------------------------------
+    def sync_read_state(self) -> list[bytes]:
+        """Every servo's Torque Enable .. Present Position block, in the order of `ids`."""
+        return self.transact("sync read", self._sync_read_once)
+
+    def _sync_read_once(self) -> list[bytes]:
+        """One SYNC_READ; the status packets' error bytes are kept (GroupSyncRead drops them)."""
+        ids = list(self.ids)
+        result = self._ph.syncReadTx(self._port, ADDR_STATE, STATE_LEN, ids, len(ids), False)
+        if result != COMM_SUCCESS:
+            return self._fail_comm(result, ids)
+        out = []
+        for dxl_id in ids:
+            data, result, error = self._ph.readRx(self._port, dxl_id, STATE_LEN)
+            if result != COMM_SUCCESS:
+                return self._fail_comm(result, [dxl_id])
+            self._check_error_byte(dxl_id, error)
+            out.append(bytes(data))
+        return out
+
+    def sync_write_goal_current(self, goal: list[int]) -> None:
+        """One GroupSyncWrite of Goal Current (units), in the order of `ids`."""
+        self._writer.clearParam()
+        for dxl_id, g in zip(self.ids, goal, strict=True):
+            self._writer.addParam(dxl_id, int(g).to_bytes(2, "little", signed=True))
+        self.transact("goal current sync write", self._sync_write_once)
+
+    def _sync_write_once(self) -> None:
+        result = self._writer.txPacket()
+        if result != COMM_SUCCESS:
+            self._fail_comm(result, list(self.ids))
+
+    # -- single-servo transactions ---------------------------------------------------------
+    def transact(self, what: str, fn: Callable[[], R]) -> R:
+        """Run one bus transaction with bounded retries on timeouts and corrupt packets."""
+        last = ""
+        for attempt in range(self.retries + 1):
+            try:
+                return fn()
+            except _Retry as exc:
+                last = str(exc)
+            except IndexError as exc:  # dynamixel-sdk on a short packet
+                last = f"short packet on {self.port_name}: {exc}"
+            if attempt < self.retries:
+                self.retried += 1
+                self._port.clearPort()
+        self.comm_errors += 1
+        raise CommError(f"{what} failed after {self.retries + 1} attempts: {last}")
+
+    def ping(self, dxl_id: int) -> int | None:
+        """The servo's model number, or None when it does not answer (one lost reply is retried)."""
+        for attempt in range(self.retries + 1):
+            model, result, _ = self._ph.ping(self._port, dxl_id)
+            if result == COMM_SUCCESS:
+                return model
+            if attempt < self.retries:
+                self.retried += 1
+                self._port.clearPort()
+        return None
+
+    def write(self, dxl_id: int, addr: int, size: int, value: int) -> None:
+        writer = {1: self._ph.write1ByteTxRx, 2: self._ph.write2ByteTxRx, 4: self._ph.write4ByteTxRx}[size]
+        data = value & ((1 << (8 * size)) - 1)
+
+        def once() -> None:
+            result, error = writer(self._port, dxl_id, addr, data)
+            if result != COMM_SUCCESS:
+                self._fail_comm(result, [dxl_id])
+            self._check_error_byte(dxl_id, error, addr)
+
+        self.transact(f"write of address {addr} to servo {dxl_id}", once)
+
+    def read1(self, dxl_id: int, addr: int) -> int:
+        def once() -> int:
+            value, result, _ = self._ph.read1ByteTxRx(self._port, dxl_id, addr)
+            if result != COMM_SUCCESS:
+                self._fail_comm(result, [dxl_id])
+            return value
+
+        return self.transact(f"read of address {addr} from servo {dxl_id}", once)
+
+    def reboot(self, dxl_id: int) -> None:
+        def once() -> None:
+            result, _ = self._ph.reboot(self._port, dxl_id)
+            if result != COMM_SUCCESS:
+                self._fail_comm(result, [dxl_id])
+
+        self.transact(f"reboot of servo {dxl_id}", once)
+
+    def check_hardware(self, dxl_id: int) -> None:
+        """HardwareFault when the servo has latched a hardware error."""
+        status = self.read1(dxl_id, ADDR_HARDWARE_ERROR)
+        if status:
+            raise HardwareFault(
+                f"servo {dxl_id} on {self.port_name}: hardware error 0x{status:02x}:"
+                f" {hardware_error_meaning(status)}; torque is off until it is rebooted"
+            )
+
+    def _check_error_byte(self, dxl_id: int, error: int, addr: int | None = None) -> None:
+        if error & ALERT_BIT:
+            self.check_hardware(dxl_id)
+        number = error & 0x7F
+        if number:
+            where = f" writing address {addr}" if addr is not None else ""
+            meaning = PACKET_ERRORS.get(number, f"error {number}")
+            raise DriverError(f"servo {dxl_id} on {self.port_name}{where}: {meaning}")
+
+    def _fail_comm(self, result: int, ids: list[int]) -> NoReturn:
+        raise _Retry(f"servo {ids} on {self.port_name}: {self._ph.getTxRxResult(result)}")
+
+
+class _Retry(Exception):
+    """A transaction that may succeed when tried again (timeout, corrupt packet)."""

@@ -1,0 +1,46 @@
+"""The XM430-W210 control table as the driver uses it: addresses, the state read's layout, error codes.
+
+Addresses and units come from the ROBOTIS e-manual (../shared/reference/dynamixel-xm430.md);
+they are written here and not shared with the servo twin, so that each checks the other.
+"""
+
+from __future__ import annotations
+
+MODEL_XM430_W210 = 1030
+ADDR_RETURN_DELAY, ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE = 9, 11, 64
+ADDR_HARDWARE_ERROR, ADDR_BUS_WATCHDOG, ADDR_GOAL_CURRENT = 70, 98, 102
+ADDR_REALTIME_TICK, ADDR_PRESENT_CURRENT, ADDR_PRESENT_VELOCITY, ADDR_PRESENT_POSITION = 120, 126, 128, 132
+# One read covers Torque Enable (64) .. Present Position (132..135): a servo whose torque was
+# turned off (by another master, or a power loss that rebooted it) and a watchdog expiry show in
+# the same transaction that reads the state. 72 bytes: at 1 Mbit/s 0.34 ms more per servo than
+# the 38 bytes from the Bus Watchdog on.
+ADDR_STATE = ADDR_TORQUE_ENABLE
+STATE_LEN = ADDR_PRESENT_POSITION + 4 - ADDR_STATE
+OFFSET_TORQUE, OFFSET_WATCHDOG = ADDR_TORQUE_ENABLE - ADDR_STATE, ADDR_BUS_WATCHDOG - ADDR_STATE
+OFFSET_TICK, OFFSET_CURRENT = ADDR_REALTIME_TICK - ADDR_STATE, ADDR_PRESENT_CURRENT - ADDR_STATE
+OFFSET_VELOCITY, OFFSET_POSITION = ADDR_PRESENT_VELOCITY - ADDR_STATE, ADDR_PRESENT_POSITION - ADDR_STATE
+WATCHDOG_EXPIRED = 0xFF
+MODE_CURRENT = 0
+ALERT_BIT = 0x80
+HARDWARE_ERRORS = {
+    0: "input voltage error",
+    2: "overheating error",
+    3: "motor encoder error",
+    4: "electrical shock error",
+    5: "overload error",
+}
+PACKET_ERRORS = {
+    1: "result fail",
+    2: "instruction error",
+    3: "CRC error",
+    4: "data range error",
+    5: "data length error",
+    6: "data limit error",
+    7: "access error",
+}
+
+
+def hardware_error_meaning(status: int) -> str:
+    """Hardware Error Status bits in words."""
+    names = [name for bit, name in HARDWARE_ERRORS.items() if status & (1 << bit)]
+    return ", ".join(names) or f"unknown bits 0x{status:02x}"
