@@ -1,7 +1,7 @@
 """dtxd's configuration: one TOML file, one section per component, every key checked.
 
 Each section maps onto the config dataclass that sits beside its component (`[xm430]` ->
-`drivers.xm430.XM430Config`, `[train]` -> `dtxd.dtxnet.train.TrainConfig`, ...). A key that does
+`drivers.xm430.XM430Config`, `[train]` -> `dtxd.dtxnet.config.TrainConfig`, ...). A key that does
 not exist, a value of the wrong type or out of range stops loading with a ConfigError that
 names the file, the section and the key. `systemd/dtxd.toml` lists every key with its default.
 """
@@ -18,13 +18,12 @@ from pathlib import Path
 
 import tomlkit
 
-from drivers.d435 import D435Config
+from drivers.d435_config import D435Config
 from drivers.mic import MicConfig
 from drivers.xm430 import TORQUE_CEILING, XM430Config
 from dtxd.babble import BabbleConfig
-from dtxd.bridge import ZenohConfig
-from dtxd.dtxnet.control import ControlConfig
-from dtxd.dtxnet.train import TrainConfig
+from dtxd.bridge_config import ZenohConfig
+from dtxd.dtxnet.config import ControlConfig, TrainConfig
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
 

@@ -7,6 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dtxd.perception.task import onsets
+
 RATE = 15.0  # Hz, the control rate of the series
 TARGETS = ("constant", "random")
 STRIP_FOR = (("1-", "constant"), ("3+", "constant"), ("oracle", "constant"))  # time plots; frames where filmed
@@ -71,7 +73,7 @@ def plots(rows: list[dict], results: list[dict], out: Path) -> None:
         fig.tight_layout()
         fig.savefig(out / f"control-{r['controller']}-{r['targets']}.png", dpi=100)
         plt.close(fig)
-        frames, hits = r["_frames"], np.flatnonzero(series["measured"] > 0)
+        frames, hits = r["_frames"], onsets(series["measured"])
         if len(frames) >= 10:
             centre = int(hits[0]) if len(hits) else len(frames) // 2
             start = min(max(0, centre - 5), len(frames) - 10)

@@ -21,9 +21,8 @@ import numpy as np
 
 from dtxd.config import Config
 from dtxd.dtxnet.control import ControlConfig, ControlStep
-from dtxd.metrics import control_loss
 from dtxd.perception.sound import band_peak
-from dtxd.perception.task import SoundCalibration
+from dtxd.perception.task import SoundCalibration, task_loss
 from dtxd.runtime.robot import Observation, WorldRobot
 from dtxd.safety import Safety, SafetyConfig
 from sim.world import World
@@ -154,7 +153,7 @@ class Oracle:
         for u in batch:
             o, angle = self.predict(*after_u0, u)
             outs.append(o)
-            losses.append(control_loss(target, o, self.control.alpha) + self.config.ready * float(angle @ angle))
+            losses.append(task_loss(target, o, self.control.alpha) + self.config.ready * float(angle @ angle))
         k = int(np.argmin(losses))
         return batch[k], outs[k], losses[k]
 

@@ -132,3 +132,13 @@ def test_every_float_key_has_a_documented_range() -> None:
                 keys = [k for k in RANGES if k == key or k.startswith(f"{key}[")]
                 assert keys, f"{key} has no range"
                 assert all(f"`{k}`" in readme for k in keys), f"{key}'s range is not in the README"
+
+
+def test_the_config_imports_without_torch_zenoh_or_pyrealsense2() -> None:
+    import subprocess
+    import sys
+
+    heavy = "{'torch', 'zenoh', 'pyrealsense2'}"
+    check = f"import sys, dtxd.config; print(sorted({heavy} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", f"importing dtxd.config imported {out.stdout.strip()}"

@@ -11,9 +11,9 @@ from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.control import ControlConfig, DTXNetController
 from dtxd.dtxnet.data import Normalisation
 from dtxd.dtxnet.model import DTXNet, DTXNetConfig
-from dtxd.dtxnet.train import TrainConfig, TrainResult, task_loss
+from dtxd.dtxnet.train import TrainConfig, TrainResult
 from dtxd.perception.image import ImageConfig
-from dtxd.perception.task import SoundCalibration
+from dtxd.perception.task import SoundCalibration, task_loss
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def _rollout(ck: Checkpoint, u: np.ndarray) -> float:
     with torch.no_grad():
         h0 = ck.model.init_state(torch.as_tensor(JOINTS[None], dtype=torch.float32), None)
         o = ck.model.rollout(h0, torch.as_tensor(u[None], dtype=torch.float32)).o[0, :, 0]
-    return float(task_loss(o, torch.as_tensor(TARGET, dtype=torch.float32), 10.0))
+    return float(task_loss(torch.as_tensor(TARGET, dtype=torch.float32), o, 10.0))
 
 
 def test_step_b_the_shifted_sequence_and_n1_minus_1_constants(ck) -> None:

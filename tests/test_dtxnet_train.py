@@ -17,9 +17,9 @@ from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.dtxnet.control import ControlConfig, DTXNetController
 from dtxd.dtxnet.data import _clean_starts, split_windows
 from dtxd.dtxnet.model import DTXNetConfig
-from dtxd.dtxnet.train import TrainConfig, evaluate, task_loss, train
+from dtxd.dtxnet.train import TrainConfig, evaluate, train
 from dtxd.perception.image import ImageConfig
-from dtxd.perception.task import calibrate
+from dtxd.perception.task import calibrate, task_loss
 
 # 60 % trains: the validation part (24 s of babbling) then holds several hits.
 CFG = TrainConfig(epochs=12, batch_size=32, seed=0, train_fraction=0.6)
@@ -59,7 +59,7 @@ def test_a_window_never_spans_a_skipped_step() -> None:
 def test_a_trained_3plus_beats_predicting_silence(windows, trained) -> None:
     w, _, _ = windows
     b = w.batch(w.val)
-    silence = float(task_loss(torch.zeros_like(b["target_o"]), b["target_o"], CFG.alpha))
+    silence = float(task_loss(b["target_o"], torch.zeros_like(b["target_o"]), CFG.alpha))
     assert (b["target_o"] > 0).sum() > 5, "the validation part must hold hits"
     assert trained.best_val_L_o < 0.9 * silence
 
@@ -132,7 +132,7 @@ def test_the_controller_sends_u_of_step_1_within_limits_and_improves_on_its_cand
             o = ck.model.rollout(ck.model.init_state(torch.as_tensor(w.joints[100:101]), w.image[100:101]), u).o[
                 0, :, 0
             ]
-        assert step.loss <= float(task_loss(o, torch.as_tensor(target, dtype=torch.float32), 10.0)) + 1e-6
+        assert step.loss <= float(task_loss(torch.as_tensor(target, dtype=torch.float32), o, 10.0)) + 1e-6
     shifted = ctl.step(joints, w.image[100].numpy(), np.roll(target, -1))
     assert shifted.u_seq.shape == (8, 2)
 

@@ -6,19 +6,44 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
-from dtxd.metrics import control_loss, match, onsets, score
+from dtxd.metrics import match, score
+from dtxd.perception.task import onsets, task_loss
 
 
-def test_control_loss_weights_target_steps_by_alpha() -> None:
+def test_task_loss_weights_target_steps_by_alpha() -> None:
     target = np.array([0, 1.0, 0, 0])
     measured = np.array([0.5, 0.5, 0, 0])
     # (0 - 0.5)^2 + 10 (1 - 0.5)^2 over 4 steps
-    assert control_loss(target, measured) == pytest.approx((0.25 + 2.5) / 4)
+    assert task_loss(target, measured) == pytest.approx((0.25 + 2.5) / 4)
+
+
+@pytest.mark.parametrize("alpha", [10.0, 3.7])
+def test_task_loss_on_tensors_is_the_loss_on_arrays_and_where_alpha_else_1(alpha: float) -> None:
+    rng = np.random.default_rng(0)
+    target = np.where(rng.random((6, 8)) < 0.3, 2 * rng.random((6, 8)), 0.0).astype(np.float32)
+    o = rng.random((6, 8)).astype(np.float32)
+    t_target, t_o = torch.as_tensor(target), torch.tensor(o, requires_grad=True)
+    per_row = task_loss(t_target[0], t_o, alpha, dim=1)  # one loss per candidate, as the optimiser asks
+    where = (torch.where(t_target[0] > 0, alpha, 1.0) * (t_target[0] - t_o) ** 2).mean(dim=1)
+    assert torch.equal(per_row, where)
+    np.testing.assert_allclose(per_row.detach().numpy(), task_loss(target[0], o, alpha, dim=1), rtol=1e-6)
+    total = task_loss(t_target, t_o, alpha)
+    assert total.item() == pytest.approx(task_loss(target, o, alpha), rel=1e-6)
+    total.backward()
+    assert t_o.grad is not None and torch.isfinite(t_o.grad).all()
 
 
 def test_onsets_are_rises_from_silence() -> None:
     assert onsets(np.array([0.2, 0.1, 0, 0, 1.0, 0.3, 0, 0.5])).tolist() == [0, 4, 7]
+
+
+def test_onsets_of_a_stream_continue_from_the_tick_before() -> None:
+    o = [0.2, 0.1, 0, 0, 1.0, 0.3, 0, 0.5]
+    ticks = [k for k, x in enumerate(o) if onsets([x], before=o[k - 1] if k else 0.0).size]
+    assert ticks == onsets(np.array(o)).tolist()
+    assert onsets([0.3, 0.0], before=0.2).tolist() == []
 
 
 def test_matching_is_within_one_step_nearest_first_and_one_to_one() -> None:

@@ -21,26 +21,8 @@ import numpy as np
 import torch
 
 from dtxd.dtxnet.checkpoint import Checkpoint
-from dtxd.dtxnet.train import task_loss
-
-
-@dataclass(frozen=True)
-class ControlConfig:
-    """The paper's control parameters (Sec. III-B); T_control may differ from T_train."""
-
-    T_control: int = 8
-    N1: int = 5
-    N2: int = 5
-    gamma_max: float = 0.3
-    u_min: float = -0.3  # N m, every motor
-    u_max: float = 0.3  # N m
-    alpha: float = 10.0
-
-    def __post_init__(self) -> None:
-        if self.T_control < 2:
-            raise ValueError(f"T_control must be >= 2 (u_opt(i=1) is sent), got {self.T_control}")
-        if self.N1 < 2 or self.N2 < 1 or self.gamma_max < 0 or self.u_min >= self.u_max:
-            raise ValueError(f"bad control config: {self}")
+from dtxd.dtxnet.config import ControlConfig
+from dtxd.perception.task import task_loss
 
 
 @dataclass(frozen=True)
@@ -104,7 +86,7 @@ class DTXNetController:
 
     def _losses(self, h0: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         o = self.model.rollout(h0.expand(len(u), -1), u).o[..., 0]  # (batch, T)
-        return task_loss(o, target, self.config.alpha, dim=1), o
+        return task_loss(target, o, self.config.alpha, dim=1), o
 
     def step(self, joints: np.ndarray | None, image: np.ndarray | None, target: np.ndarray) -> ControlStep:
         """One period: the measured robot state, the target o(1..T_control) -> the command to send."""

@@ -13,42 +13,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from dtxd.dtxnet.config import TrainConfig
 from dtxd.dtxnet.data import Windows
 from dtxd.dtxnet.model import DTXNet, DTXNetConfig, Prediction
+from dtxd.perception.task import task_loss
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """The paper's training settings (Sec. III-B), plus what it leaves open (batch, lr)."""
-
-    T_train: int = 8  # steps unrolled per window (>= T_control)
-    w_j: float = 1.0  # weight of L_j, the joint-state loss
-    w_i: float = 30.0  # weight of L_i, the image loss
-    w_o: float = 10.0  # weight of L_o, the task-state loss
-    alpha: float = 10.0  # weight of L_o on steps where the target o > 0
-    epochs: int = 100
-    train_fraction: float = 0.8  # first 80 % of each run by time trains, the rest validates
-    batch_size: int = 64  # not given in the paper
-    lr: float = 1e-3  # Adam's default; the paper names Adam only
-    seed: int = 0
-    threads: int = 2  # torch CPU threads: this machine's 2 cores
-    device: str = "cpu"  # or "cuda"; deterministic only on the CPU
-
-    def __post_init__(self) -> None:
-        if self.T_train < 1 or self.epochs < 1 or self.batch_size < 1 or not 0 < self.train_fraction < 1:
-            raise ValueError(f"bad training config: {self}")
-
-
-def task_loss(o_pred: torch.Tensor, o_target: torch.Tensor, alpha: float, dim: int | None = None) -> torch.Tensor:
-    """L_o: alpha (o_target - o)^2 where o_target > 0, else (o_target - o)^2, averaged (eq. loss).
-
-    `dim` keeps the other dimensions: one loss per candidate sequence at control time.
-    """
-    weight = torch.where(o_target > 0, alpha, 1.0)
-    squared = weight * (o_target - o_pred) ** 2
-    return squared.mean() if dim is None else squared.mean(dim=dim)
 
 
 @dataclass
@@ -62,7 +32,7 @@ class Losses:
 
 
 def compute_losses(pred: Prediction, b: dict[str, torch.Tensor], cfg: TrainConfig) -> tuple[torch.Tensor, Losses]:
-    L_o = task_loss(pred.o, b["target_o"], cfg.alpha)
+    L_o = task_loss(b["target_o"], pred.o, cfg.alpha)
     L = cfg.w_o * L_o
     parts = Losses(L_o=L_o.item())
     if pred.joints is not None:

@@ -1,10 +1,22 @@
-"""The task state o from the band peak v (paper Sec. II-E-1), and its calibration from data."""
+"""The task state o (paper Sec. II-E-1): o from the band peak v, hit onsets, and the loss L_o.
+
+The one definition of each: the control loop, training, the control optimiser, the metrics
+and the oracle all use these. Nothing here imports torch, so the config can import it.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:
+    import torch
+
+ALPHA = 10.0  # the paper's alpha: L_o weighs the steps where a hit is asked (o_target > 0) this much
+Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 
 
 @dataclass(frozen=True)
@@ -27,23 +39,45 @@ class SoundCalibration:
         return {"v_thre": self.v_thre, "v_ref": self.v_ref}
 
 
+def onsets(o: ArrayLike, before: float = 0.0) -> np.ndarray:
+    """Ticks where o rises from 0 (a hit's first loud window); `before` is o of the tick before o[0]."""
+    loud = np.asarray(o) > 0
+    return np.flatnonzero(loud & ~np.concatenate([[before > 0], loud[:-1]]))
+
+
+def hit_volume(o: np.ndarray, onset: int) -> float:
+    """A hit's volume: its loudest window, the onset or the next (a strike may land late in one)."""
+    return float(np.max(o[onset : onset + 2]))
+
+
+def task_loss(o_target: Array, o: Array, alpha: float = ALPHA, dim: int | None = None) -> Array:
+    """L_o (eq. loss): alpha (o_target - o)^2 where o_target > 0, else (o_target - o)^2, averaged.
+
+    Numpy arrays (metrics, oracle) or torch tensors (training, the control optimiser). `dim`
+    keeps the other dimensions: one loss per candidate sequence at control time.
+    """
+    asked = o_target > 0
+    # where(asked, alpha, 1) spelt with operators that numpy and torch share, exactly as where.
+    weight = alpha * asked + ~asked
+    squared = weight * (o_target - o) ** 2
+    return squared.mean() if dim is None else squared.mean(dim)
+
+
 def calibrate(v: np.ndarray, noise_margin: float = 12.0) -> SoundCalibration:
     """v_thre and v_ref from the band peaks of a babbling run.
 
     Most steps of babbling are quiet, so the median of v is the noise floor, and noise peaks
     stay within a few times it; v_thre is `noise_margin` times the median. v_ref is the median
-    band peak of the hits (the largest v of the two steps from each rise through v_thre), so
-    that a typical hit reads o = 1 and the paper's targets up to 2 ask for a hit twice as loud.
+    volume of the hits (rises through v_thre), so that a typical hit reads o = 1 and the
+    paper's targets up to 2 ask for a hit twice as loud.
     """
     v = np.asarray(v, dtype=float)
     v_thre = noise_margin * float(np.median(v))
     loud = v >= v_thre
-    onsets = np.flatnonzero(loud[1:] & ~loud[:-1]) + 1
-    if len(onsets) < 3 or loud.mean() > 0.5:
+    hits = onsets(loud)
+    if len(hits) < 3 or loud.mean() > 0.5:
         raise ValueError(
-            f"{len(onsets)} hits above v_thre = {v_thre:.4g} in {len(v)} steps: too few hits (or too "
+            f"{len(hits)} hits above v_thre = {v_thre:.4g} in {len(v)} steps: too few hits (or too "
             "much noise) to calibrate; record a babbling run that strikes the drum"
         )
-    # A strike may land late in a window, so its loudest window is the onset or the next.
-    peaks = [v[i : i + 2].max() for i in onsets]
-    return SoundCalibration(v_thre=v_thre, v_ref=float(np.median(peaks)))
+    return SoundCalibration(v_thre=v_thre, v_ref=float(np.median([hit_volume(v, i) for i in hits])))

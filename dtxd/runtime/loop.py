@@ -24,6 +24,7 @@ from typing import Protocol
 import numpy as np
 
 from dtxd.dtxnet.control import ControlStep, NonFiniteError
+from dtxd.perception.task import onsets
 from dtxd.runtime.robot import BusFault, Observation, Robot
 from dtxd.safety import Safety, excursion
 from dtxd.timeline import Pattern, Timeline, next_horizon
@@ -159,7 +160,7 @@ class ControlTask:
         self._applied = np.zeros(self.robot.motors)
         self._inputs_time = math.nan
         self._model_error = ""
-        self._loud = self._hit = False
+        self._o, self._hit = 0.0, False  # o of the tick before, for its onsets
 
     def run(self, ticks: int | None = None, stop: threading.Event | None = None) -> None:
         """Tick until `ticks` have run or `stop` is set."""
@@ -240,8 +241,8 @@ class ControlTask:
     def _update(self, obs: Observation | None, horizon: np.ndarray, u: np.ndarray) -> ControlStep | None:
         """Plan the next period; nothing outside run (or a model fault, which retries every tick)."""
         self._model_error = ""
-        loud = obs is not None and obs.o > 0
-        self._hit, self._loud = loud and not self._loud, loud
+        o = obs.o if obs is not None else 0.0
+        self._hit, self._o = onsets([o], before=self._o).size > 0, o
         self.counters.hits += self._hit
         can_plan = obs is not None and (obs.mask is not None or not self.controller.needs_image)
         if self.mode in ("run", "error") and can_plan and not self.safety.estopped:

@@ -1,0 +1,48 @@
+"""DTXNET's training and control settings, importable without torch (for the config file)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dtxd.perception.task import ALPHA
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The paper's training settings (Sec. III-B), plus what it leaves open (batch, lr)."""
+
+    T_train: int = 8  # steps unrolled per window (>= T_control)
+    w_j: float = 1.0  # weight of L_j, the joint-state loss
+    w_i: float = 30.0  # weight of L_i, the image loss
+    w_o: float = 10.0  # weight of L_o, the task-state loss
+    alpha: float = ALPHA  # weight of L_o on steps where the target o > 0
+    epochs: int = 100
+    train_fraction: float = 0.8  # first 80 % of each run by time trains, the rest validates
+    batch_size: int = 64  # not given in the paper
+    lr: float = 1e-3  # Adam's default; the paper names Adam only
+    seed: int = 0
+    threads: int = 2  # torch CPU threads: this machine's 2 cores
+    device: str = "cpu"  # or "cuda"; deterministic only on the CPU
+
+    def __post_init__(self) -> None:
+        if self.T_train < 1 or self.epochs < 1 or self.batch_size < 1 or not 0 < self.train_fraction < 1:
+            raise ValueError(f"bad training config: {self}")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The paper's control parameters (Sec. III-B); T_control may differ from T_train."""
+
+    T_control: int = 8
+    N1: int = 5
+    N2: int = 5
+    gamma_max: float = 0.3
+    u_min: float = -0.3  # N m, every motor
+    u_max: float = 0.3  # N m
+    alpha: float = ALPHA
+
+    def __post_init__(self) -> None:
+        if self.T_control < 2:
+            raise ValueError(f"T_control must be >= 2 (u_opt(i=1) is sent), got {self.T_control}")
+        if self.N1 < 2 or self.N2 < 1 or self.gamma_max < 0 or self.u_min >= self.u_max:
+            raise ValueError(f"bad control config: {self}")
