@@ -25,8 +25,9 @@ import zenoh
 
 from dtxd.bridge import ZenohConfig, session_config
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon, running_in_thread
+from dtxd.daemon import Daemon
 from dtxd.dataset import open_run
+from dtxd.runtime.threaded import running_in_thread
 from sim.dxl_bus import DxlBusTwin
 
 PORT = 27447

@@ -10,10 +10,11 @@ import numpy as np
 from dtxd.bridge import ZenohConfig
 from dtxd.client import request
 from dtxd.config import Config
-from dtxd.daemon import Daemon, running_in_thread
+from dtxd.daemon import Daemon
 from dtxd.dtxnet.model import TYPES
 from dtxd.evaluate import tick_series
 from dtxd.metrics import match, onsets
+from dtxd.runtime.threaded import running_in_thread
 
 TARGETS, QUICK_TARGETS = 20, 3
 QUICK_TYPES = ("3+",)

@@ -9,11 +9,12 @@ in seconds since the stream was configured.
 
 Host time of a sample. A block reaches the callback once its last sample is captured, plus a
 transport latency that is never negative and only sometimes large (scheduling, a busy machine).
-So the driver keeps, per stream segment, the smallest `receipt time - last index / rate` seen:
-the host time of sample i is `offset + i / rate`. The minimum rejects the jitter of late
-callbacks; the minimum of each 2 s lets the estimate follow the drift between the ADC's crystal
-and the host clock, at up to 500 ppm. The estimate is later than the true capture time by the
-smallest transport latency, which lies within one block (on the twin: about 0.2 ms).
+So the driver maps the sample clock (index / rate) onto the host clock with a `ClockMap`
+(drivers/clock.py): per stream segment, the smallest `receipt time - last index / rate` seen is
+the offset, and the host time of sample i is `offset + i / rate`. The minimum rejects the jitter
+of late callbacks; the minimum of the last 2 s lets the estimate follow the drift between the
+ADC's crystal and the host clock, at up to 500 ppm. The estimate is later than the true capture
+time by the smallest transport latency, which lies within one block (on the twin: about 0.2 ms).
 `window(t, n)` uses it to return the n samples that end at host time t, e.g. a control tick.
 
 Losses are counted and logged, never silent:
@@ -21,14 +22,14 @@ Losses are counted and logged, never silent:
 - gaps: the sample clock fell behind the host clock by more than `gap_tolerance` and stayed
   behind for `gap_confirm`, so samples were lost upstream (an overrun in the sound card, the USB
   link or the twin). `lost_samples` estimates how many. The index keeps counting the samples
-  delivered; the host-time mapping starts a new segment at the gap.
+  delivered; the clock map starts a new segment at the gap.
 A source that delivers samples faster than real time (the twin's FIFO after the twin closed)
 puts the driver in ERROR and stops the stream.
 
 sounddevice is imported at configure, not with this module: its import initialises PortAudio,
 which probes every ALSA device, and MicConfig and AudioWindow are needed without that.
 PortAudio lists the devices once, then: a microphone plugged in later is not found until
-PortAudio is re-initialised (see sim/mic_twin.py).
+PortAudio is re-initialised (see sim/alsa_fifo.py).
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.base import DeviceNotFound, Driver, DriverError, State
+from drivers.clock import ClockMap
+from drivers.ring import SampleRing
 
 if TYPE_CHECKING:
     import sounddevice as sd
@@ -101,98 +104,6 @@ class AudioWindow:
     missing: int  # leading samples not (or no longer) in the ring buffer, filled with zeros
 
 
-class _SampleClock:
-    """Maps stream sample indices to host time from the receipt times of blocks."""
-
-    def __init__(self, rate: float, tolerance: float, confirm: float) -> None:
-        """An empty clock at `rate` Hz; gaps need a lag over `tolerance` s held for `confirm` s."""
-        self.rate = rate
-        self.tolerance = tolerance
-        self.confirm = confirm
-        self.starts: list[int] = []  # first index of each segment
-        self.offsets: list[float] = []  # s: host time of sample i = offsets[k] + i / rate
-        self._resync = True
-        self._rise: list[float] | None = None  # a lag in progress: [start time, first index, min offset, n]
-        self._win_start = 0.0
-        self._win_min = math.inf
-        self._recent: deque[tuple[float, int]] = deque()  # (receipt time, end index) over the last 1 s
-
-    def resync(self) -> None:
-        """The stream (re)starts: the next block begins a new segment, no gap implied."""
-        self._resync = True
-
-    def update(self, host_time: float, first: int, n: int) -> tuple[str, float] | None:
-        """Account for a block received at `host_time`; returns ("gap", lost s) or ("lead", s)."""
-        offset = host_time - (first + n - 1) / self.rate
-        lead = self._check_lead(host_time, first + n)
-        if self._resync:
-            self._resync = False
-            self._new_segment(first, offset, host_time)
-            return lead
-        ref = self.offsets[-1]
-        if offset < ref:
-            self.offsets[-1] = offset  # earlier than the estimate: the estimate was late
-            self._rise = None
-        elif offset > ref + self.tolerance:
-            rise = self._rise
-            if rise is None:
-                self._rise = [host_time, first, offset, 1]
-            else:
-                rise[2] = min(rise[2], offset)
-                rise[3] += 1
-                if host_time - rise[0] >= self.confirm and rise[3] >= 3:
-                    self._new_segment(int(rise[1]), rise[2], host_time)
-                    return ("gap", rise[2] - ref)
-        else:
-            self._rise = None
-        self._win_min = min(self._win_min, offset)
-        span = host_time - self._win_start
-        if span >= DRIFT_WINDOW:
-            # A minimum that stays above the estimate by less than a gap is drift (or a host too
-            # busy to ever answer promptly): follow it, no faster than a crystal can drift.
-            rise = self._win_min - self.offsets[-1]
-            if 0 < rise <= self.tolerance:
-                self.offsets[-1] += min(rise, MAX_DRIFT * span)
-            self._win_start, self._win_min = host_time, math.inf
-        return lead
-
-    def _new_segment(self, first: int, offset: float, host_time: float) -> None:
-        """Start a segment at index `first` whose host time is `offset + i / rate`."""
-        self.starts.append(first)
-        self.offsets.append(offset)
-        self._rise = None
-        self._win_start, self._win_min = host_time, math.inf
-
-    def _check_lead(self, host_time: float, end: int) -> tuple[str, float] | None:
-        """("lead", s) when the last second brought more than MAX_LEAD s of audio beyond real time."""
-        recent = self._recent
-        recent.append((host_time, end))
-        while host_time - recent[0][0] > 1.0:
-            recent.popleft()
-        t0, end0 = recent[0]
-        lead = (end - end0) / self.rate - (host_time - t0)
-        return ("lead", lead) if lead > MAX_LEAD else None
-
-    def forget_before(self, index: int) -> None:
-        """Drop segments that end before `index` (no longer in the ring)."""
-        while len(self.starts) > 1 and self.starts[1] <= index:
-            del self.starts[0], self.offsets[0]
-
-    def host_time(self, index: int) -> float:
-        """Estimated host time at which sample `index` was captured."""
-        k = max(0, np.searchsorted(self.starts, index, side="right") - 1)
-        return self.offsets[k] + index / self.rate
-
-    def index_at(self, t: float, newest: int) -> int:
-        """Index of the sample captured at host time `t`, at most `newest` and never inside a gap."""
-        for k in range(len(self.starts) - 1, -1, -1):
-            start = self.starts[k]
-            if k == 0 or t >= self.offsets[k] + start / self.rate:
-                end = self.starts[k + 1] - 1 if k + 1 < len(self.starts) else newest
-                return min(round((t - self.offsets[k]) * self.rate), end)
-        raise AssertionError("unreachable: segment 0 always matches")
-
-
 class MicDriver(Driver):
     """A microphone through sounddevice: blocks to listeners, a ring buffer and host-timed windows."""
 
@@ -205,10 +116,10 @@ class MicDriver(Driver):
         self.device_name: str | None = None  # PortAudio's name of the opened device
         self._stream: sd.InputStream | None = None
         self._stopping = False
-        self._ring_lock = threading.Lock()
-        self._ring = np.zeros(max(c.block_size, round(c.ring_seconds * c.sample_rate)), dtype=np.float32)
-        self._next_index = 0  # index of the next sample delivered
-        self._clock = _SampleClock(c.sample_rate, c.gap_tolerance, c.gap_confirm)
+        self._ring_lock = threading.Lock()  # the ring and the clock map, written in PortAudio's thread
+        self._ring = SampleRing(max(c.block_size, round(c.ring_seconds * c.sample_rate)))
+        self._clock = ClockMap(DRIFT_WINDOW, MAX_DRIFT, c.gap_tolerance, c.gap_confirm)
+        self._recent: deque[tuple[float, int]] = deque()  # (receipt time, end index) over the last 1 s
         self.blocks = 0  # callbacks received
         self.overflows = 0  # blocks PortAudio flagged with input overflow
         self.gaps = 0  # losses found from timing: the sample clock fell behind the host clock
@@ -302,19 +213,14 @@ class MicDriver(Driver):
         """
         if n <= 0 or n > self._ring.size:
             raise ValueError(f"window of {n} samples: need 1 to {self._ring.size} (the ring)")
-        out = np.zeros(n, dtype=np.float32)
         with self._ring_lock:
-            newest = self._next_index - 1
+            newest = self._ring.end - 1
             if newest < 0:
-                return AudioWindow(out, -n, -math.inf, math.inf, n)
-            end = self._clock.index_at(end_host_time, newest)
+                return AudioWindow(np.zeros(n, dtype=np.float32), -n, -math.inf, math.inf, n)
+            end = min(round(self._clock.to_device(end_host_time) * self.sample_rate), newest)
             first = end - n + 1
-            oldest = max(0, self._next_index - self._ring.size)
-            lo = max(first, oldest)
-            if lo <= end:
-                out[lo - first :] = self._read_ring(lo, end + 1)
-            end_time = self._clock.host_time(end)
-        missing = min(n, max(0, lo - first))
+            out, missing = self._ring.read(first, n)
+            end_time = self._clock.to_host(end / self.sample_rate)
         age = end_host_time - end_time
         # Within half a sample the window ends at the asked time: what is left is rounding.
         return AudioWindow(out, first, end_time, age if age > 0.5 / self.sample_rate else 0.0, missing)
@@ -322,20 +228,20 @@ class MicDriver(Driver):
     def host_time_of(self, index: int) -> float:
         """Estimated host monotonic time (s) at which stream sample `index` was captured."""
         with self._ring_lock:
-            if not self._clock.starts:
+            if not self._clock.ready:
                 raise ValueError(f"{self.name}: {self._label()}: no audio received yet")
-            return self._clock.host_time(index)
+            return self._clock.to_host(index / self.sample_rate)
 
     @property
     def samples(self) -> int:
         """Samples delivered since the driver was made (the next block's first index)."""
-        return self._next_index
+        return self._ring.end
 
     def counters(self) -> dict[str, int]:
         """Health counters, for status and telemetry."""
         return {
             "blocks": self.blocks,
-            "samples": self._next_index,
+            "samples": self._ring.end,
             "overflows": self.overflows,
             "gaps": self.gaps,
             "lost_samples": self.lost_samples,
@@ -348,24 +254,24 @@ class MicDriver(Driver):
         host_time = time.monotonic()  # first: the copy below must not count as transport latency
         mono = indata[:, 0].copy() if indata.shape[1] == 1 else indata.mean(axis=1, dtype=np.float32)
         with self._ring_lock:
-            first = self._next_index
-            self._write_ring(mono, first)
-            self._next_index += frames
-            self._clock.forget_before(self._next_index - self._ring.size)
-            event = self._clock.update(host_time, first, frames)
+            first = self._ring.write(mono)
+            self._clock.forget_before(self._ring.oldest / self.sample_rate)
+            self._clock.update(host_time, (first + frames - 1) / self.sample_rate)
+            step = self._clock.last_step
+        lead = self._lead(host_time, first + frames)
         self.blocks += 1
         overflow = bool(status.input_overflow)
         if overflow:
             self.overflows += 1
             self._warn("overflow", "input overflow at sample %d (%d so far)", first, self.overflows)
-        if event is not None and event[0] == "gap":
-            lost = round(event[1] * self.sample_rate)
+        if step > 0:
+            lost = round(step * self.sample_rate)
             self.lost_samples += lost  # before gaps: whoever sees the gap sees its size
             self.gaps += 1
             self._warn("gap", "gap of about %d samples before sample %d (%d so far)", lost, first, self.gaps)
-        elif event is not None:
+        elif lead > MAX_LEAD:
             self.fail(
-                f"{self._label()}: delivers samples {event[1]:.2f} s ahead of real time over 1 s, "
+                f"{self._label()}: delivers samples {lead:.2f} s ahead of real time over 1 s, "
                 f"its source has no clock (on the twin: closed too early, or PortAudio reads more "
                 f"than its chunk: block_size must divide it, latency 'low')"
             )
@@ -387,24 +293,14 @@ class MicDriver(Driver):
             self.fail(f"{self._label()}: the input stream stopped on its own")
 
     # -- helpers ---------------------------------------------------------------------------
-    def _write_ring(self, x: np.ndarray, first: int) -> None:
-        """Store samples `x` whose first has stream index `first`."""
-        size = self._ring.size
-        if x.size > size:
-            first += x.size - size
-            x = x[-size:]
-        start = first % size
-        head = min(x.size, size - start)
-        self._ring[start : start + head] = x[:head]
-        self._ring[: x.size - head] = x[head:]
-
-    def _read_ring(self, lo: int, hi: int) -> np.ndarray:
-        """A copy of stream samples [lo, hi), all of them still in the ring."""
-        size = self._ring.size
-        start, stop = lo % size, hi % size
-        if start < stop or hi - lo == 0:
-            return self._ring[start:stop].copy()
-        return np.concatenate([self._ring[start:], self._ring[:stop]])
+    def _lead(self, host_time: float, end: int) -> float:
+        """How far (s) the audio received over the last second runs ahead of real time."""
+        recent = self._recent
+        recent.append((host_time, end))
+        while host_time - recent[0][0] > 1.0:
+            recent.popleft()
+        t0, end0 = recent[0]
+        return (end - end0) / self.sample_rate - (host_time - t0)
 
     def _find_input(self, device: str | int | None) -> tuple[int, dict]:
         """Resolve `device` to a PortAudio input device, or raise DeviceNotFound listing the inputs."""

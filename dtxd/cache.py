@@ -2,10 +2,11 @@
 
 The camera driver calls `on_frame` from its own thread; the control side asks for a
 `Snapshot` at a tick time t: the newest frame captured at or before t, with its age, and the
-audio window that ends at t (from the microphone driver's ring buffer, which maps the sample
+audio window that ends at t (from the microphone driver's ring buffer, which maps its sample
 clock onto the host clock itself). A frame's capture time is its device timestamp mapped onto
-the host clock by a `ClockMap`, so its age counts the transport delay too. Joint readings need
-no cache: the control task reads the bus itself, at the tick (read -> update -> write).
+the host clock by a `ClockMap` (drivers/clock.py, as the microphone's sample clock is), so its
+age counts the transport delay too. Joint readings need no cache: the control task reads the
+bus itself, at the tick (read -> update -> write).
 """
 
 from __future__ import annotations
@@ -16,33 +17,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from drivers.base import Sample
+from drivers.clock import ClockMap
 from drivers.mic import AudioWindow
-
-
-class ClockMap:
-    """Maps a device clock onto the host monotonic clock: host = device + offset.
-
-    Every sample arrives after it was taken, so host arrival - device time is the offset plus
-    a transport delay >= 0; the smallest such value seen in the last `window` seconds is the
-    estimate. A short window follows a clock that jumps (a reset camera) or runs at another
-    rate: a real camera's clock differs by parts per million, but the twin's world clock falls
-    behind whenever the machine is too busy to keep real time, and then the estimate lags by
-    at most that rate difference times `window` (40 ms for a world 8 % slow).
-    """
-
-    def __init__(self, window: float = 0.5) -> None:
-        self.window = window
-        self._seen: deque[tuple[float, float]] = deque()  # (host arrival, host - device), increasing
-
-    def update(self, host_time: float, device_time: float) -> float:
-        """Account for one arrival; returns its capture time on the host clock (<= host_time)."""
-        offset = host_time - device_time
-        while self._seen and self._seen[-1][1] >= offset:
-            self._seen.pop()  # a monotonic deque: older, larger offsets can never be the minimum again
-        self._seen.append((host_time, offset))
-        while host_time - self._seen[0][0] > self.window:
-            self._seen.popleft()
-        return device_time + self._seen[0][1]
 
 
 @dataclass(frozen=True)

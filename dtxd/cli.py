@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import datetime
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -31,6 +32,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM/Ctrl-C)")
     for q in (run, p):
         q.add_argument("--seed", type=int, default=0, help="seed of the twin's noise and of the random pattern")
+        q.add_argument(
+            "--override-checkpoint",
+            action="store_true",
+            help="use [image], [sound] v_thre/v_ref and [collect] rate where they differ from the checkpoint's",
+        )
 
     demo = sub.add_parser("demo", help="scripted swing on the twin: strikes, band peaks, PNGs")
     demo.add_argument("--out", type=Path, default=Path("dtxd-demo"), help="folder for PNG output")
@@ -43,6 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0, help="first world and target seed, the same for every controller")
     ev.add_argument("--seeds", type=int, default=1, help="seeds per run: seed, seed + 1, ... (default 1)")
     ev.add_argument("--lockstep", action="store_true", help="drive the world directly, as fast as it goes")
+    ev.add_argument("--jobs", type=int, help="lockstep runs side by side (default: one per CPU; real time: 1)")
     ev.add_argument("--models", type=Path, default=Path("models"), help="folder of the dtxnet-<type>.pt")
     ev.add_argument("--out", type=Path, default=Path("eval"), help="table, JSON and plots (default eval/)")
     ev.add_argument("--oracle-samples", type=int, default=48, help="world rollouts per tick of the oracle (48)")
@@ -150,15 +157,14 @@ def _run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
-    from dtxd.daemon import Daemon, ModeFilter
+    from dtxd.daemon import Daemon
+    from dtxd.runtime.logs import tag_with_mode
 
     cfg = _load_config(args)
     if getattr(args, "pattern", None):
         cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern=args.pattern))
-    daemon = Daemon(cfg, sim=args.sim, seed=args.seed)
-    for handler in logging.getLogger().handlers:
-        handler.addFilter(ModeFilter(daemon))
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s [%(robot)s %(mode)s] %(name)s: %(message)s"))
+    daemon = Daemon(cfg, sim=args.sim, seed=args.seed, override_checkpoint=args.override_checkpoint)
+    tag_with_mode(daemon)
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -191,7 +197,8 @@ def _eval(args: argparse.Namespace) -> int:
     seeds = list(range(args.seed, args.seed + args.seeds))
     oracle = OracleConfig(samples=args.oracle_samples, seed=args.seed)
     cfg = _load_config(args)
-    evaluate(cfg, controllers, targets, args.minutes, seeds, args.out, args.models, oracle, lockstep=args.lockstep)
+    jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1) if args.lockstep else 1
+    evaluate(cfg, controllers, targets, args.minutes, seeds, args.out, args.models, oracle, args.lockstep, jobs)
     print((args.out / "results.md").read_text())
     return 0
 
@@ -280,7 +287,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _scan(args: argparse.Namespace) -> int:
-    from drivers.xm430 import SCAN_BAUDRATES, list_serial_ports, scan
+    from drivers.xm430_port import SCAN_BAUDRATES, list_serial_ports, scan
 
     ports = args.port or list_serial_ports()
     if not ports:

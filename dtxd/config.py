@@ -23,7 +23,7 @@ from drivers.mic import MicConfig
 from drivers.xm430 import TORQUE_CEILING, XM430Config
 from dtxd.babble import BabbleConfig
 from dtxd.bridge_config import ZenohConfig
-from dtxd.dtxnet.config import ControlConfig, TrainConfig
+from dtxd.dtxnet.config import ControlConfig, PlannerConfig, TrainConfig
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
 
@@ -65,6 +65,9 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "control.u_min": _TQ,
     "control.u_max": _TQ,
     "control.alpha": (1.0, 1e3, ""),
+    "planner.ready_kp": (0.0, 10.0, "N m/rad"),
+    "planner.ready_kd": (0.0, 1.0, "N m s/rad"),
+    "planner.ready_pose": (-math.pi, math.pi, "rad"),
     "daemon.stale_joints": (0.01, 1.0, "s"),
     "daemon.stale_frame": (0.01, 1.0, "s"),
     "daemon.stale_audio": (0.01, 1.0, "s"),
@@ -142,6 +145,7 @@ class Config:
     collect: CollectConfig = field(default_factory=CollectConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
 
@@ -223,6 +227,8 @@ def cross_check(cfg: Config) -> None:
         raise ValueError(f"babble.theta_min {b.theta_min} must be below babble.theta_max {b.theta_max}")
     if cfg.control.u_min >= cfg.control.u_max or cfg.babble.u_min >= cfg.babble.u_max:
         raise ValueError("u_min must be below u_max in [control] and [babble]")
+    if cfg.planner.ready_pose and len(cfg.planner.ready_pose) != motors:
+        raise ValueError(f"planner.ready_pose needs one angle per servo of xm430.ids ({motors}), or none")
 
 
 def _section(source: str, name: str, cls: type, table: object) -> object:

@@ -13,10 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import gc
 import logging
-import os
 import threading
 import time
 from pathlib import Path
@@ -26,15 +24,17 @@ import torch
 
 from dtxd.bridge import Bridge
 from dtxd.commands import CommandError, parse_estop, parse_pattern, parse_target
-from dtxd.dataset import DatasetWriter
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
-from dtxd.dtxnet.control import DTXNetController
 from dtxd.notify import sd_notify
-from dtxd.runtime.controllers import DTXNet
+from dtxd.runtime.controllers import dtxnet
 from dtxd.runtime.devices import Devices, Supervisor, open_devices, wait_for_sensors
+from dtxd.runtime.logs import log_mode
 from dtxd.runtime.loop import Controller, ControlTask, Staleness, TickRecord, WallClock
 from dtxd.runtime.recorder import Recorder
 from dtxd.runtime.robot import DriverRobot, Observation
+from dtxd.runtime.storage import estop_path, recording
+from dtxd.runtime.telemetry import publish_tick, status_document
+from dtxd.runtime.trained import trained_settings
 from dtxd.safety import EstopLatch, Safety, SafetyConfig
 from dtxd.timeline import Timeline, TimelineFull, make_pattern
 from dtxd.versions import versions
@@ -42,35 +42,34 @@ from dtxd.versions import versions
 log = logging.getLogger("dtxd")
 
 
-class ModeFilter(logging.Filter):
-    """Adds the robot id and the daemon's mode to every log record."""
-
-    def __init__(self, daemon: Daemon) -> None:
-        super().__init__()
-        self.daemon = daemon
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        record.robot, record.mode = self.daemon.robot, self.daemon.mode
-        return True
-
-
 class Daemon:
-    """The running robot: one instance per process. `controller` replaces DTXNET (eval's baselines)."""
+    """The running robot: one instance per process. `controller` replaces DTXNET (eval's baselines).
 
-    def __init__(self, cfg, sim: bool = False, seed: int = 0, controller: Controller | None = None) -> None:
+    With DTXNET, the image pipeline, the calibration and the control rate are the checkpoint's;
+    `override_checkpoint` lets config keys set to other values replace them (dtxd.runtime.trained).
+    """
+
+    def __init__(
+        self,
+        cfg,
+        sim: bool = False,
+        seed: int = 0,
+        controller: Controller | None = None,
+        override_checkpoint: bool = False,
+    ) -> None:
         self.cfg, self.sim, self.seed = cfg, sim, seed
         default_robot = type(cfg.robot)().id
         self.robot = "sim" if sim and cfg.robot.id == default_robot else cfg.robot.id
         self.checkpoint = Checkpoint(Path(cfg.daemon.model)) if controller is None else None
         self.model_hash = file_hash(Path(cfg.daemon.model)) if controller is None else None
-        self.controller = controller or DTXNet(DTXNetController(self.checkpoint, cfg.control))
-        self.calibration = cfg.sound.calibration() or (self.checkpoint.calibration if self.checkpoint else None)
-        if self.calibration is None:
+        self.trained = trained_settings(cfg, self.checkpoint, override_checkpoint)
+        if self.trained.calibration is None:
             raise ValueError("no sound calibration: set [sound] v_thre and v_ref, or give a DTXNET checkpoint")
-        self.safety = Safety(SafetyConfig.of(cfg), EstopLatch(state_dir(cfg) / f"estop-{self.robot}.json"))
+        self.controller = controller or dtxnet(self.checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg))
+        self.safety = Safety(SafetyConfig.of(cfg), EstopLatch(estop_path(cfg, self.robot)))
         self.timeline = Timeline()
         start = cfg.daemon.pattern if cfg.daemon.pattern != "auto" else ("constant" if sim else "off")
-        self.pattern = make_pattern(start, cfg.collect.rate, seed)
+        self.pattern = make_pattern(start, self.trained.rate, seed)
         self.task: ControlTask | None = None
         self.supervisor: Supervisor | None = None
         self.bridge: Bridge | None = None
@@ -107,7 +106,7 @@ class Daemon:
 
     def on_pattern(self, payload: bytes) -> dict:
         cmd = parse_pattern(payload)
-        self.pattern = make_pattern(cmd.pattern, self.cfg.collect.rate, cmd.seed)
+        self.pattern = make_pattern(cmd.pattern, self.trained.rate, cmd.seed)
         if self.task is not None:
             self.task.pattern = self.pattern
         log.info("pattern %s (seed %d)", cmd.pattern, cmd.seed)
@@ -126,39 +125,7 @@ class Daemon:
 
     def status(self) -> dict:
         """The status document (queryable dtxd/<robot>/status)."""
-        drivers = {}
-        if self.devices is not None:
-            for name in ("bus", "camera", "mic"):
-                d = getattr(self.devices, name)
-                drivers[name] = {"state": d.state.value, "error": d.error}
-        counters = dataclasses.asdict(self.task.counters) if self.task is not None else {}
-        return {
-            "robot": self.robot,
-            "mode": self.mode,
-            "reason": self.reason,
-            "sim": self.sim,
-            "controller": self.controller.name,
-            "model": {
-                "path": self.cfg.daemon.model if self.checkpoint else None,
-                "type": self.checkpoint.type if self.checkpoint else None,
-                "sha256": self.model_hash,
-            },
-            "pattern": self.pattern.name,
-            "estop": self.safety.estopped,
-            "pending_targets": len(self.timeline.pending(time.monotonic())),
-            "uptime": time.monotonic() - self.started,
-            "counters": {
-                **counters,
-                "watchdog_expiries": getattr(self.task.robot, "watchdog_expiries", 0) if self.task else 0,
-                "restarts": self.supervisor.restarts if self.supervisor else 0,
-                "commands_rejected": self.bridge.rejected if self.bridge else 0,
-                "commands_clamped": self.safety.clamped,
-                "commands_braked": self.safety.braked,
-            },
-            "drivers": drivers,
-            "control": dataclasses.asdict(self.cfg.control),
-            "versions": versions(),
-        }
+        return status_document(self)
 
     # -- running ---------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
@@ -209,20 +176,19 @@ class Daemon:
 
     def _task(self, dev: Devices, recorder: Recorder | None) -> ControlTask:
         c, d = self.cfg, self.cfg.daemon
-        image = self.checkpoint.image_config if self.checkpoint else c.image
         task = ControlTask(
-            DriverRobot(dev, image, self.calibration, c.sound.window),
+            DriverRobot(dev, self.trained.image, self.trained.calibration, c.sound.window),
             self.controller,
             self.safety,
             WallClock(),
-            c.collect.rate,
+            self.trained.rate,
             c.control.T_control,
             timeline=self.timeline,
             pattern=self.pattern,
             staleness=Staleness(d.stale_joints, d.stale_frame, d.stale_audio),
             listeners=[self._publish] + ([recorder] if recorder else []),
         )
-        task.on_mode = _log_mode
+        task.on_mode = log_mode
         return task
 
     def _warm_up(self) -> None:
@@ -257,79 +223,13 @@ class Daemon:
         log.error("%s: %s", source, error)
         self.bridge.publish("error", {"source": source, "error": error, "time": time.time()})
 
-    @contextlib.contextmanager
-    def _recording(self, dev: Devices):
-        if not self.cfg.daemon.record:
-            yield None
-            return
-        path = Path(self.cfg.daemon.record) / f"run-{self.robot}-{time.strftime('%Y%m%d-%H%M%S')}.zarr"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        attrs = {"seed": self.seed, "sim": self.sim, "control_rate": self.cfg.collect.rate, "versions": versions()}
-        recorder = Recorder(DatasetWriter(path, {**attrs, "calibration": self.calibration.as_dict()}, dev.background))
-        try:
-            yield recorder
-        finally:
-            recorder.close()
+    def _recording(self, dev: Devices) -> contextlib.AbstractContextManager[Recorder | None]:
+        t = self.trained
+        attrs = {"seed": self.seed, "sim": self.sim, "control_rate": t.rate, "calibration": t.calibration.as_dict()}
+        return recording(self.cfg.daemon.record, self.robot, {**attrs, "versions": versions()}, dev.background)
 
     def _publish(self, rec: TickRecord, obs: Observation | None) -> None:
         sd_notify("WATCHDOG=1")  # a hung loop stops these and systemd restarts the daemon
-        doc = rec.as_dict()
-        state_keys = ("time", "tick", "mode", "reason", "angle", "velocity", "torque", "band_peak")
-        self.bridge.publish("state", {**{k: doc[k] for k in state_keys}, "o": rec.measured})
-        control_keys = ("angle", "velocity", "torque", "band_peak", "hit", "t")
-        self.bridge.publish("control", {k: v for k, v in doc.items() if k not in control_keys})
-        if rec.hit:
-            self.bridge.publish(
-                "event/hit", {"time": rec.time, "volume": rec.measured, "band_peak": rec.band_peak, "tick": rec.tick}
-            )
+        publish_tick(self.bridge, rec)
         for listener in self.tick_listeners:
             listener(rec)
-
-
-def _log_mode(mode: str, reason: str) -> None:
-    (log.warning if mode in ("safe", "error", "estop") else log.info)(
-        "mode %s%s", mode, f": {reason}" if reason else ""
-    )
-
-
-def state_dir(cfg) -> Path:
-    """Where the daemon keeps what must survive a restart (the e-stop).
-
-    [daemon] state_dir, else systemd's $STATE_DIRECTORY (StateDirectory=dtxd: /var/lib/dtxd), else
-    $XDG_STATE_HOME/dtxd (~/.local/state/dtxd).
-    """
-    if cfg.daemon.state_dir:
-        return Path(cfg.daemon.state_dir)
-    if os.environ.get("STATE_DIRECTORY"):
-        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
-    return Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "dtxd"
-
-
-@contextlib.contextmanager
-def running_in_thread(daemon: Daemon, start_timeout: float = 120.0):
-    """Run the daemon on an event loop of its own in a thread; yield once it controls, stop on exit."""
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    errors: list[BaseException] = []
-
-    def serve() -> None:
-        try:
-            loop.run_until_complete(daemon.run(stop))
-        except BaseException as exc:
-            errors.append(exc)
-
-    thread = threading.Thread(target=serve, name="dtxd-daemon", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + start_timeout
-    # Safe mode is what the first ticks may see while the sensors catch up after the start.
-    while daemon.mode in ("starting", "safe") and not errors and time.monotonic() < deadline:
-        time.sleep(0.05)
-    try:
-        if daemon.mode in ("starting", "stopped"):
-            raise RuntimeError(f"the daemon did not start: {errors[0] if errors else daemon.mode}")
-        yield daemon
-    finally:
-        loop.call_soon_threadsafe(stop.set)
-        thread.join(timeout=30)
-    if errors:
-        raise errors[0]

@@ -11,7 +11,7 @@ from dtxd.perception.task import onsets
 
 RATE = 15.0  # Hz, the control rate of the series
 TARGETS = ("constant", "random")
-STRIP_FOR = (("1-", "constant"), ("3+", "constant"), ("oracle", "constant"))  # time plots; frames where filmed
+STRIP_FOR = (("3+", "constant"), ("default", "constant"), ("oracle", "constant"))  # time plots; frames where filmed
 
 
 def _cell(row: dict, key: str, digits: int) -> str:

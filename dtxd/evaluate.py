@@ -5,7 +5,8 @@ Constant (o = 1 every 2 s) and Random (10 % of steps, U[0, 2]) targets, for each
 clocks: lockstep (`--lockstep`: the task drives the MuJoCo world directly, deterministic per
 seed, as fast as the machine allows) or real time (the daemon on the twins, through the
 drivers; the final check). The controllers: the silent arm and Type 0 (baselines), the six
-DTXNET types (the shipped checkpoints), and the oracle (lockstep only: it plans on the world).
+DTXNET types (the shipped checkpoints) under the paper's planner, `default` (what `dtxd run`
+runs: [daemon] model under [planner]), and the oracle (lockstep only: it plans on the world).
 """
 
 from __future__ import annotations
@@ -23,22 +24,23 @@ import numpy as np
 import torch
 
 from dtxd.config import Config
-from dtxd.daemon import Daemon, running_in_thread
+from dtxd.daemon import Daemon
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
-from dtxd.dtxnet.control import DTXNetController
 from dtxd.dtxnet.model import TYPES
 from dtxd.eval_report import STRIP_FOR, plots, table
 from dtxd.metrics import score
 from dtxd.oracle import OracleConfig, OraclePolicy
 from dtxd.perception.task import SoundCalibration
-from dtxd.runtime.controllers import Babbling, DTXNet, Silent
+from dtxd.runtime.controllers import Babbling, Silent, dtxnet
 from dtxd.runtime.loop import Controller, ControlTask, LockstepClock, TickRecord
 from dtxd.runtime.robot import Observation, WorldRobot
+from dtxd.runtime.threaded import running_in_thread
+from dtxd.runtime.trained import trained_settings
 from dtxd.safety import Safety, SafetyConfig
 from dtxd.timeline import make_pattern
 from dtxd.versions import versions
 
-CONTROLLERS = ("silent", "type0", *TYPES, "oracle")
+CONTROLLERS = ("silent", "type0", *TYPES, "default", "oracle")  # default: what `dtxd run` runs
 
 METRICS = ("score", "precision", "recall", "f1", "volume_error", "unrequested_per_min")
 
@@ -49,8 +51,22 @@ def run_daemon_for(daemon: Daemon, seconds: float) -> None:
         time.sleep(seconds)
 
 
-def _model(models: Path, controller: str) -> Path:
-    return models / f"dtxnet-{controller if controller in TYPES else '3+'}.pt"
+def _is_dtxnet(name: str) -> bool:
+    return name in TYPES or name == "default"
+
+
+def _model(models: Path, name: str, cfg: Config) -> Path:
+    """The checkpoint a controller runs; the baselines and the oracle take the 3+'s calibration from it."""
+    if name == "default":
+        return models / Path(cfg.daemon.model).name
+    return models / f"dtxnet-{name if name in TYPES else '3+'}.pt"
+
+
+def _setup(cfg: Config, name: str) -> Config:
+    """The config of a run: the six types run the paper's planner, `default` the config's [planner]."""
+    if name == "default":
+        return cfg
+    return dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, preset="paper"))
 
 
 def _baseline(name: str, cfg: Config, seed: int) -> Controller | None:
@@ -67,23 +83,23 @@ def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle,
     from sim.world import World
 
     world = World(seed=seed)
-    image = Checkpoint(_model(models, name)).image_config if name in TYPES else cfg.image
-    robot = WorldRobot(world, image, calibration, cfg.sound.window)
+    checkpoint = Checkpoint(_model(models, name, cfg)) if _is_dtxnet(name) else None
+    trained = trained_settings(cfg, checkpoint)  # a DTXNET runs with what it was trained with, as in the daemon
+    calibration = trained.calibration or calibration
+    robot = WorldRobot(world, trained.image, calibration, cfg.sound.window)
     if name == "oracle":
         controller = OraclePolicy(robot, cfg, calibration, oracle)
     else:
-        controller = _baseline(name, cfg, seed) or DTXNet(
-            DTXNetController(Checkpoint(_model(models, name)), cfg.control)
-        )
+        controller = _baseline(name, cfg, seed) or dtxnet(checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg))
     robot.render = controller.needs_image or frames is not None
     task = ControlTask(
         robot,
         controller,
         Safety(SafetyConfig.of(cfg)),
         LockstepClock(),
-        cfg.collect.rate,
+        trained.rate,
         cfg.control.T_control,
-        pattern=make_pattern(targets, cfg.collect.rate, seed),
+        pattern=make_pattern(targets, trained.rate, seed),
     )
     records: list[TickRecord] = []
 
@@ -94,7 +110,7 @@ def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle,
 
     task.listeners.append(on_tick)
     try:
-        task.run(ticks=round(seconds * cfg.collect.rate))
+        task.run(ticks=round(seconds * trained.rate))
     finally:
         world.close()
     return records
@@ -105,11 +121,11 @@ def run_realtime(cfg, name, targets, seconds, seed, models, frames):
     if name == "oracle":
         raise ValueError("the oracle plans on the world itself: run it with --lockstep")
     cfg = dataclasses.replace(
-        cfg, daemon=dataclasses.replace(cfg.daemon, model=str(_model(models, name)), pattern=targets)
+        cfg, daemon=dataclasses.replace(cfg.daemon, model=str(_model(models, name, cfg)), pattern=targets)
     )
     controller = _baseline(name, cfg, seed)
     if controller is not None and cfg.sound.calibration() is None:  # the baselines take the 3+'s calibration
-        cal = Checkpoint(_model(models, "3+")).calibration
+        cal = Checkpoint(_model(models, "3+", cfg)).calibration
         cfg = dataclasses.replace(cfg, sound=dataclasses.replace(cfg.sound, v_thre=cal.v_thre, v_ref=cal.v_ref))
     daemon = Daemon(cfg, sim=True, seed=seed, controller=controller)
     records: list[TickRecord] = []
@@ -145,13 +161,14 @@ def _for_json(series: dict[str, np.ndarray]) -> dict[str, list]:
 
 
 def calibration_for(cfg: Config, models: Path, name: str) -> SoundCalibration:
-    """The config's calibration, else the checkpoint's (the 3+'s for the baselines and the oracle)."""
-    return cfg.sound.calibration() or Checkpoint(_model(models, name)).calibration
+    """The baselines' and the oracle's calibration: the config's, else the 3+'s (a DTXNET has its own)."""
+    return cfg.sound.calibration() or Checkpoint(_model(models, name, cfg)).calibration
 
 
 def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, film: bool = False) -> dict:
     """One controller under one target generation and seed: its scores, per-tick series and, if `film`, frames."""
     frames: list | None = [] if film else None
+    cfg = _setup(cfg, name)
     if lockstep:
         calibration = calibration_for(cfg, models, name)
         records = run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames)
@@ -160,15 +177,17 @@ def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, f
     running = [r for r in records if r.mode == "run"]
     series = tick_series(running)
     compute = np.array([r.compute_ms for r in running])
-    s = score(series["target"], series["measured"], cfg.collect.rate, cfg.control.alpha)
-    dtxnet = name in TYPES
+    rate = 1.0 / float(np.median(np.diff([r.t for r in running])))  # the rate the run had, the model's
+    s = score(series["target"], series["measured"], rate, cfg.control.alpha)
+    model = _model(models, name, cfg) if _is_dtxnet(name) else None
     return {
         "controller": name,
         "targets": targets,
         "seed": seed,
         "clock": "lockstep" if lockstep else "real time",
-        "model": _model(models, name).name if dtxnet else ("the MuJoCo world" if name == "oracle" else None),
-        "model_sha256": file_hash(_model(models, name)) if dtxnet else None,
+        "model": model.name if model else ("the MuJoCo world" if name == "oracle" else None),
+        "model_sha256": file_hash(model) if model else None,
+        "planner": dataclasses.asdict(cfg.planner) if model else None,
         "ticks": len(running),
         "overruns": records[-1].overruns if records else 0,
         "latency_ms_p50": float(np.median(compute)),
@@ -205,7 +224,7 @@ def _run_all(todo: list[tuple], films: list[bool], jobs: int, threads: int) -> l
             results.append(_timed(args, film, threads))
             _report(i, len(todo), results[-1])
         return results
-    cost = {"oracle": 0, **{t: 1 if t[0] != "1" else 2 for t in TYPES}}  # the oracle and image types are slowest
+    cost = {"oracle": 0, "default": 1, **{t: 1 if t[0] != "1" else 2 for t in TYPES}}  # slowest first
     order = sorted(range(len(todo)), key=lambda k: cost.get(todo[k][1], 3))
     done: dict[int, dict] = {}
     # spawn, not fork: the parent may hold an OpenGL context and torch's threads

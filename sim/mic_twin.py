@@ -6,32 +6,9 @@ microphone, so the whole audio path below the driver is the real one. The route:
     MicTwin.write() -> queue -> ADC thread (one 480-sample chunk every 10 ms of wall clock)
       -> FIFO -> ALSA `file` PCM (infile = the FIFO, slave = null) -> ALSA `plug` -> PortAudio
 
-The ALSA configuration is a file in a temporary directory, added to the process's
-`ALSA_CONFIG_PATH` after the system's `alsa.conf` (so the real devices stay visible):
-
-    pcm.dtxd_twin_mic {
-        type plug                       # converts to whatever PortAudio asks for
-        slave {
-            pcm {
-                type file               # reads its samples from `infile`
-                slave.pcm { type null } # the clock-less source under it
-                file "/dev/null"        # the plugin must also write the stream somewhere
-                infile "<tmp>/mic.fifo"
-                format "raw"
-            }
-            format FLOAT_LE             # the bytes in the FIFO: float32, mono, 48 kHz
-            rate 48000
-            channels 1
-        }
-    }
-
+The device (`sim/alsa_fifo.py`) is an ALSA `file` PCM reading a FIFO; this module is its ADC.
 Facts this rests on (alsa-lib 1.2.8, PortAudio 19.6, sounddevice 0.5, checked with strace):
 
-- The file plugin reads `infile` only on the read/write path, not through mmap. On this
-  device PortAudio uses that path: `snd_pcm_readi`, one host buffer per `read()` of the FIFO.
-- Opening the PCM opens the FIFO for reading, which blocks until a writer has it open. The
-  twin therefore holds it open read-write from start to close, so PortAudio can enumerate and
-  open the device at any time.
 - PortAudio ignores short reads: the part of its buffer that `read()` did not fill goes to the
   callback as stale memory. A read on a pipe returns what is there, so every write and every
   drain here is a whole chunk. With the driver's block size dividing the chunk (480) and
@@ -43,11 +20,8 @@ Facts this rests on (alsa-lib 1.2.8, PortAudio 19.6, sounddevice 0.5, checked wi
   audio, because a reader blocked on an empty FIFO cannot be stopped (`Pa_AbortStream` waits
   for the read). After `close()` the reader sees end of file and PortAudio spins; the driver
   detects samples arriving faster than real time and stops. Close the driver first.
-- PortAudio lists devices once, in `Pa_Initialize`. `start()` re-initialises it (sounddevice's
-  `_terminate()` / `_initialize()`, the re-scan its maintainer recommends) when the twin's
-  device is not listed yet. That closes every open PortAudio stream: start the twin before
-  opening streams. alsa-lib itself reloads its configuration at the next open whenever
-  `ALSA_CONFIG_PATH` or one of its files changed, so no variable has to be set in advance.
+- The twin makes PortAudio re-scan its devices at `start()`, which closes every open
+  PortAudio stream: start the twin before opening streams.
 
 Nobody reading is like an ADC whose buffer overruns: at most `max_backlog` of audio waits in
 the FIFO, and the oldest chunks are drained and counted in `dropped`.
@@ -60,16 +34,14 @@ import bisect
 import fcntl
 import logging
 import os
-import shutil
-import tempfile
 import termios
 import threading
 import time
-import weakref
 from collections import deque
-from pathlib import Path
 
 import numpy as np
+
+from sim.alsa_fifo import FifoCaptureDevice
 
 log = logging.getLogger(__name__)
 
@@ -77,106 +49,6 @@ DEFAULT_NAME = "dtxd_twin_mic"
 CHUNK = 480  # samples per FIFO write: 10 ms at 48 kHz; the driver's block size must divide it
 IDLE_FLUSH = 0.05  # s without write() after which a remainder shorter than a chunk is sent
 _BYTES_PER_SAMPLE = 4  # float32 mono
-_CONFIG_VAR = "ALSA_CONFIG_PATH"
-# Temporary directories are named <prefix><pid>-<random>: a killed process (SIGKILL, SIGTERM
-# without a handler) leaves its directory behind, and the next twin removes it.
-_DIR_PREFIX = "dtxd-mic-"
-
-_PCM_TEMPLATE = """\
-# Written by dtxd's MicTwin for this process; removed when the twin closes.
-pcm.{name} {{
-    type plug
-    slave {{
-        pcm {{
-            type file
-            slave.pcm {{ type null }}
-            file "/dev/null"
-            infile "{fifo}"
-            format "raw"
-        }}
-        format FLOAT_LE
-        rate {rate}
-        channels 1
-    }}
-}}
-"""
-
-# ALSA_CONFIG_PATH is per process: the twins alive in it, and the value from before the first.
-_env_lock = threading.Lock()
-_active_configs: dict[str, Path] = {}
-_env_before: str | None = None
-
-
-def _system_config() -> str | None:
-    """The configuration ALSA reads when ALSA_CONFIG_PATH is unset, if it exists."""
-    top = Path(os.environ.get("ALSA_CONFIG_DIR", "/usr/share/alsa")) / "alsa.conf"
-    return str(top) if top.is_file() else None
-
-
-def _apply_env() -> None:
-    """Point ALSA_CONFIG_PATH at the system configuration plus every live twin's file."""
-    if not _active_configs:
-        if _env_before is None:
-            os.environ.pop(_CONFIG_VAR, None)
-        else:
-            os.environ[_CONFIG_VAR] = _env_before
-        return
-    base = _env_before if _env_before is not None else _system_config()
-    parts = ([base] if base else []) + [str(p) for p in _active_configs.values()]
-    os.environ[_CONFIG_VAR] = ":".join(parts)
-
-
-def _register(name: str, config: Path) -> None:
-    """Add a twin's ALSA file to this process's ALSA_CONFIG_PATH."""
-    global _env_before
-    with _env_lock:
-        if name in _active_configs:
-            raise RuntimeError(f"MicTwin: an ALSA device named {name!r} is already live in this process")
-        if not _active_configs:
-            _env_before = os.environ.get(_CONFIG_VAR)
-        _active_configs[name] = config
-        _apply_env()
-
-
-def _unregister(name: str) -> None:
-    """Take a twin's ALSA file out of ALSA_CONFIG_PATH again."""
-    with _env_lock:
-        if _active_configs.pop(name, None) is not None:
-            _apply_env()
-
-
-def _remove_stale_dirs() -> None:
-    """Remove the temporary directories of twins whose process died without closing them."""
-    for d in Path(tempfile.gettempdir()).glob(f"{_DIR_PREFIX}*-*"):
-        pid = d.name[len(_DIR_PREFIX) :].split("-", 1)[0]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            shutil.rmtree(d, ignore_errors=True)
-        except PermissionError:
-            pass  # alive, another user's
-
-
-def _make_visible_to_portaudio(name: str) -> None:
-    """Re-initialise PortAudio if its device list, made at initialisation, lacks `name`."""
-    import sounddevice as sd  # imported here: its import enumerates devices, needs the env var set
-
-    def listed() -> bool:
-        """Whether PortAudio's device list has `name` as an input."""
-        return any(d["name"] == name and d["max_input_channels"] > 0 for d in sd.query_devices())
-
-    if listed():
-        return
-    if sd._initialized:
-        sd._terminate()
-    sd._initialize()
-    if not listed():
-        raise RuntimeError(
-            f"MicTwin: PortAudio does not list {name!r} after re-initialising; "
-            f"{_CONFIG_VAR}={os.environ.get(_CONFIG_VAR)!r}"
-        )
 
 
 class MicTwin:
@@ -193,11 +65,10 @@ class MicTwin:
         """A twin at `sample_rate` Hz named `name`; `chunk` samples per write, `max_*` in s."""
         if sample_rate <= 0 or chunk <= 0:
             raise ValueError(f"sample_rate and chunk must be positive, got {sample_rate}, {chunk}")
-        if not name.replace("_", "").isalnum():
-            raise ValueError(f"ALSA device name must be letters, digits and _, got {name!r}")
         self.sample_rate = sample_rate
         self.name = name
         self.chunk = chunk
+        self._device = FifoCaptureDevice(name, sample_rate)
         # Whole chunks only: the FIFO must always hold a multiple of what PortAudio reads.
         self._max_backlog_chunks = max(1, round(max_backlog * sample_rate / chunk))
         if (self._max_backlog_chunks + 1) * chunk * _BYTES_PER_SAMPLE > 65536:
@@ -219,10 +90,6 @@ class MicTwin:
         self._flowing = False  # the last chunk was all world audio
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._fd = -1
-        self._dir: Path | None = None
-        self._finalizer: weakref.finalize | None = None
-        self._registered = False  # our file is in ALSA_CONFIG_PATH
         self._closed = False
 
     @property
@@ -235,20 +102,8 @@ class MicTwin:
         """Create the FIFO and the ALSA device, make PortAudio list it and start the ADC clock."""
         if self._thread is not None or self._closed:
             raise RuntimeError(f"MicTwin {self.name!r}: start() once, before close()")
-        _remove_stale_dirs()
-        self._dir = Path(tempfile.mkdtemp(prefix=f"{_DIR_PREFIX}{os.getpid()}-"))
-        self._finalizer = weakref.finalize(self, shutil.rmtree, self._dir, True)
         try:
-            fifo = self._dir / "mic.fifo"
-            os.mkfifo(fifo, 0o600)
-            # Read-write never blocks on a FIFO (Linux), and as a writer it lets ALSA's blocking
-            # open for reading return at once; non-blocking so the ADC thread never waits on it.
-            self._fd = os.open(fifo, os.O_RDWR | os.O_NONBLOCK)
-            config = self._dir / "asoundrc"
-            config.write_text(_PCM_TEMPLATE.format(name=self.name, fifo=fifo, rate=self.sample_rate))
-            _register(self.name, config)
-            self._registered = True
-            _make_visible_to_portaudio(self.name)
+            self._device.open()
         except Exception:
             self.close()
             raise
@@ -265,13 +120,7 @@ class MicTwin:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        if self._registered:
-            _unregister(self.name)
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
-        if self._finalizer is not None:
-            self._finalizer()
+        self._device.close()
 
     def __enter__(self) -> MicTwin:
         """Start the twin."""
@@ -331,7 +180,7 @@ class MicTwin:
             data = self._take_chunk(k * self.chunk)
             self._drain_backlog()
             try:
-                os.write(self._fd, data.tobytes())
+                os.write(self._device.fd, data.tobytes())
             except BlockingIOError:
                 self.dropped += self.chunk  # the pipe is full; max_backlog keeps this from happening
             except OSError as exc:
@@ -390,13 +239,13 @@ class MicTwin:
     def _drain_backlog(self) -> None:
         """Keep at most max_backlog in the FIFO by draining its oldest whole chunks."""
         buf = array.array("i", [0])
-        fcntl.ioctl(self._fd, termios.FIONREAD, buf)
+        fcntl.ioctl(self._device.fd, termios.FIONREAD, buf)
         chunk_bytes = self.chunk * _BYTES_PER_SAMPLE
         excess = buf[0] // chunk_bytes + 1 - self._max_backlog_chunks
         if excess <= 0:
             return
         try:
-            got = os.read(self._fd, excess * chunk_bytes)
+            got = os.read(self._device.fd, excess * chunk_bytes)
         except BlockingIOError:
             return  # the reader emptied it meanwhile
         self.dropped += len(got) // _BYTES_PER_SAMPLE

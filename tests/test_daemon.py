@@ -16,7 +16,8 @@ from dtxd.bridge import ZenohConfig, session_config
 from dtxd.cli import main
 from dtxd.client import ClientError, request
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon, running_in_thread
+from dtxd.daemon import Daemon
+from dtxd.runtime.threaded import running_in_thread
 
 PORT = 17447 + os.getpid() % 1000
 

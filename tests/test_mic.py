@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from drivers.base import DeviceNotFound, DriverError, LifecycleError, Sample, State
-from drivers.mic import AudioBlock, MicConfig, MicDriver
+from drivers.clock import ClockMap
+from drivers.mic import DRIFT_WINDOW, MAX_DRIFT, AudioBlock, MicConfig, MicDriver
 from dtxd.perception.sound import band_peak
 from sim.mic_twin import MicTwin
 from sim.world import World
@@ -52,6 +53,29 @@ def _closes_promptly(d: MicDriver, timeout: float = 5.0) -> bool:
     t.start()
     t.join(timeout)
     return not t.is_alive() and d.state is State.FINALIZED
+
+
+def test_the_sample_clock_rides_out_jitter_and_starts_a_segment_at_a_gap() -> None:
+    """Late blocks are jitter; 0.1 s of samples lost upstream is one step, and each side keeps its offset."""
+    config = MicConfig()
+    clock = ClockMap(DRIFT_WINDOW, MAX_DRIFT, config.gap_tolerance, config.gap_confirm)
+    rng = np.random.default_rng(0)
+    lost = 4800  # samples the ADC captured but nobody delivered, before block 300
+    steps = []
+    for k in range(600):
+        last = (k + 1) * BLOCK - 1  # index of the block's last sample, as delivered
+        captured = 50.0 + (last + (lost if k >= 300 else 0)) / FS
+        late = 0.0002 + rng.exponential(0.002) + (0.015 if k % 50 == 7 else 0.0)  # some very late
+        clock.update(captured + late, last / FS)
+        steps.append(clock.last_step)
+    (stepped,) = np.flatnonzero(steps)  # one step, confirmed within gap_confirm of the gap
+    assert 300 < stepped <= 300 + config.gap_confirm * FS / BLOCK + 1
+    assert abs(steps[stepped] * FS - lost) < BLOCK
+    before, after = 300 * BLOCK - 1, 300 * BLOCK  # the last sample before the gap, the first after
+    assert 0 < clock.to_host(before / FS) - (50.0 + before / FS) < 0.001
+    assert 0 < clock.to_host(after / FS) - (50.0 + (after + lost) / FS) < 0.001
+    in_gap = 50.0 + (before + lost / 2) / FS  # host time at which the lost samples were captured
+    assert round(clock.to_device(in_gap) * FS) == before
 
 
 def test_a_strike_reaches_the_driver_in_band_on_time(twin: MicTwin, mic: MicDriver) -> None:

@@ -20,7 +20,8 @@ import zenoh
 from dtxd.bridge import ZenohConfig, session_config
 from dtxd.client import request
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon, running_in_thread
+from dtxd.daemon import Daemon
+from dtxd.runtime.threaded import running_in_thread
 from dtxd.timeline import MAX_PENDING
 from tests.test_daemon_process import Notifications
 

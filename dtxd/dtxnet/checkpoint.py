@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import asdict
 from pathlib import Path
 
@@ -33,8 +34,10 @@ def save(
     calibration: SoundCalibration,
     image_config: ImageConfig,
     datasets: list[dict],
+    *,
+    control_rate: float | None = None,
 ) -> str:
-    """Write the checkpoint; returns the SHA-256 of the file."""
+    """Write the checkpoint; returns the SHA-256 of the file. `control_rate`: Hz of the runs trained on."""
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(
         {
@@ -46,6 +49,7 @@ def save(
             "normalisation": normalisation.as_dict(),
             "calibration": calibration.as_dict(),
             "image_config": asdict(image_config),
+            "control_rate": control_rate,
             "datasets": datasets,
             "seed": train_config.seed,
             "best_epoch": result.best_epoch,
@@ -116,6 +120,10 @@ class Checkpoint:
         image = data.get("image_config", {})
         self.image_config = ImageConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in image.items()})
         self.train_config = TrainConfig(**data["train_config"])
+        rate = data.get("control_rate")
+        if rate is not None and not (isinstance(rate, int | float) and math.isfinite(rate) and rate > 0):
+            raise CheckpointError(f"{self.path}: control_rate must be a positive number of Hz, got {rate!r}")
+        self.control_rate = None if rate is None else float(rate)  # None: saved before dtxd stored it
 
     @property
     def type(self) -> str:

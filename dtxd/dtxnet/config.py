@@ -46,3 +46,27 @@ class ControlConfig:
             raise ValueError(f"T_control must be >= 2 (u_opt(i=1) is sent), got {self.T_control}")
         if self.N1 < 2 or self.N2 < 1 or self.gamma_max < 0 or self.u_min >= self.u_max:
             raise ValueError(f"bad control config: {self}")
+
+
+PRESETS = ("paper", "ready")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Which planner runs DTXNET at control time: the paper's, or the paper's with a ready posture.
+
+    `paper` runs Sec. II-D at every tick, exactly as published. `ready` (beyond the paper) runs
+    the same optimisation only while a target is in the horizon, and in between holds the arm at
+    a ready pose with a PD command: with no target, every quiet sequence costs the same to
+    L_control, so the paper's optimiser lets the arm drift past the soft limits, where the data
+    is thin and no strike fits in the horizon.
+    """
+
+    preset: str = "ready"
+    ready_kp: float = 0.3  # N m per rad from the ready pose
+    ready_kd: float = 0.03  # N m per rad/s
+    ready_pose: tuple[float, ...] = ()  # rad per motor; empty: the middle of the soft limits
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"planner preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")

@@ -42,6 +42,10 @@ def train_types(
 ) -> dict[str, dict]:
     """Train each type, write out/dtxnet-<type>.pt and the report; returns a summary per type."""
     runs = [open_run(p) for p in datasets]
+    rates = {r.attrs.get("control_rate") for r in runs}
+    if len(rates) != 1 or None in rates:
+        raise ValueError(f"the runs must share one recorded control_rate, got {sorted(map(str, rates))}")
+    rate = rates.pop()
     windows = split_windows(runs, cfg.T_train, calibration, cfg.train_fraction)
     print(
         f"{len(runs)} run(s), {len(windows.train)} training and {len(windows.val)} validation windows of "
@@ -54,7 +58,9 @@ def train_types(
     for kind in types:
         result = train(DTXNetConfig(type=kind), windows, cfg, _progress(kind, cfg.epochs))
         path = out / f"dtxnet-{kind}.pt"
-        digest = checkpoint.save(path, result, cfg, windows.normalisation, calibration, image_config, meta)
+        digest = checkpoint.save(
+            path, result, cfg, windows.normalisation, calibration, image_config, meta, control_rate=rate
+        )
         summary[kind] = {
             "checkpoint": path.name,
             "sha256": digest,

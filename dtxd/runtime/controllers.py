@@ -5,8 +5,11 @@ from __future__ import annotations
 import numpy as np
 
 from dtxd.babble import BabbleConfig, RandomTorque
+from dtxd.dtxnet.checkpoint import Checkpoint
+from dtxd.dtxnet.config import ControlConfig, PlannerConfig
 from dtxd.dtxnet.control import ControlStep, DTXNetController
 from dtxd.runtime.robot import Observation
+from dtxd.safety import SafetyConfig
 
 
 def _hold(u: np.ndarray, horizon: int) -> ControlStep:
@@ -60,3 +63,36 @@ class Silent:
 
     def step(self, obs: Observation, horizon: np.ndarray, applied: np.ndarray) -> ControlStep:
         return _hold(self._zero, self._horizon)
+
+
+class Ready:
+    """DTXNET while a target is in the horizon, a PD hold at the ready pose otherwise (PlannerConfig `ready`)."""
+
+    def __init__(self, inner: DTXNet, config: PlannerConfig, safety: SafetyConfig) -> None:
+        self.inner = inner
+        self.name = f"{inner.name} + ready posture"
+        self.needs_image = inner.needs_image
+        lo, hi = np.asarray(safety.theta_min, float), np.asarray(safety.theta_max, float)
+        self._pose = np.asarray(config.ready_pose, float) if config.ready_pose else (lo + hi) / 2
+        self._gains = config.ready_kp, config.ready_kd
+        c = inner.optimiser.config
+        self._u_limit = c.u_min, c.u_max
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, obs: Observation, horizon: np.ndarray, applied: np.ndarray) -> ControlStep:
+        if np.any(np.asarray(horizon) > 0):
+            return self.inner.step(obs, horizon, applied)
+        self.inner.reset()  # the next plan starts afresh, not from a sequence the hold has overridden
+        kp, kd = self._gains
+        u = np.clip(kp * (self._pose - obs.angle) - kd * obs.velocity, *self._u_limit)
+        return _hold(u, len(horizon))
+
+
+def dtxnet(
+    checkpoint: Checkpoint, control: ControlConfig, planner: PlannerConfig, safety: SafetyConfig
+) -> DTXNet | Ready:
+    """The DTXNET controller of a checkpoint under the planner's preset."""
+    paper = DTXNet(DTXNetController(checkpoint, control))
+    return paper if planner.preset == "paper" else Ready(paper, planner, safety)

@@ -1,0 +1,35 @@
+"""The two clocks agree: a controller scores the same in lockstep as through the drivers in real time."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dtxd.config import load
+from dtxd.evaluate import run_one
+
+SECONDS = 30.0
+SEEDS = range(5)
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+def _hits_and_score(r: dict) -> np.ndarray:
+    return np.array([r["n_hits"] * 60.0 / SECONDS, r["score"]])
+
+
+@pytest.mark.parametrize("controller", ["type0", "1-"])
+def test_real_time_agrees_with_lockstep_within_the_seeds_spread(controller: str) -> None:
+    cfg = load(MODELS / "sim.toml")
+    lockstep = np.array(
+        [_hits_and_score(run_one(cfg, controller, "random", SECONDS, s, MODELS, None, True)) for s in SEEDS]
+    )
+    real_time = _hits_and_score(run_one(cfg, controller, "random", SECONDS, 0, MODELS, None, False))
+    mean, spread = lockstep.mean(axis=0), lockstep.std(axis=0)
+    # Two spreads of five seeds, and never tighter than 2 hits a minute and 0.05 in score: the
+    # real-time run differs from its lockstep twin only by when the drivers deliver each tick.
+    allowed = np.maximum(2 * spread, [2.0, 0.05])
+    assert np.all(np.abs(real_time - mean) <= allowed), (
+        f"{controller}: real time (hits/min, score) {real_time} vs lockstep {mean} +- {spread}"
+    )
