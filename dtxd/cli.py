@@ -108,21 +108,26 @@ def _subparser(common: argparse.ArgumentParser) -> type[argparse.ArgumentParser]
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = _parser().parse_args(argv)
-    from drivers.base import DriverError
-    from dtxd.bridge import BridgeError
-    from dtxd.client import ClientError
-    from dtxd.config import ConfigError
-    from dtxd.dataset import DatasetError
-    from dtxd.dtxnet.checkpoint import CheckpointError
-
     try:
         return _dispatch(args)
-    except (ConfigError, DatasetError, CheckpointError, DriverError, ClientError, BridgeError, ValueError) as exc:
+    except Exception as exc:
+        if not isinstance(exc, _expected_errors()):
+            raise
         print(f"dtxd: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("dtxd: interrupted", file=sys.stderr)
         return 130
+
+
+def _expected_errors() -> tuple[type[Exception], ...]:
+    """The errors that end a command with a message, not a traceback: bad input, missing hardware.
+
+    Config, dataset and checkpoint errors are ValueErrors. The others come from modules a command
+    may never load, so only those already imported are named: `dtxd status` need not load torch.
+    """
+    names = {"drivers.base": "DriverError", "dtxd.client": "ClientError", "dtxd.bridge": "BridgeError"}
+    return (ValueError, *(getattr(sys.modules[m], n) for m, n in names.items() if m in sys.modules))
 
 
 def _dispatch(args: argparse.Namespace) -> int:

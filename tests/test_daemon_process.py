@@ -99,11 +99,13 @@ def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_m
 
 
 def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_model: Path, tmp_path: Path) -> None:
-    # A real optimisation made slow by its settings: 2000 candidates over 60 steps.
+    # A real optimisation made slow by its settings: 2000 candidates over 60 steps, every tick
+    # (the paper's planner: the ready posture would not plan without a target).
     cfg = tmp_path / "slow.toml"
     port = PORT + 1
     cfg.write_text(
         f'[daemon]\nmodel = "{small_model}"\npattern = "off"\n[control]\nT_control = 60\nN1 = 2000\nN2 = 2000\n'
+        '[planner]\npreset = "paper"\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
     )
     proc = subprocess.Popen(
