@@ -9,7 +9,7 @@ import numpy as np
 
 from drivers.base import Sample
 from drivers.d435 import D435Driver
-from dtxd.babble import BabbleConfig, RandomTorque
+from dtxd.runtime.babble import BabbleConfig, RandomTorque
 from sim.rs_twin import RealSenseTwin
 from sim.world import World
 

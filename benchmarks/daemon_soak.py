@@ -9,8 +9,8 @@ import time
 import numpy as np
 
 from dtxd.config import Config
-from dtxd.daemon import Daemon
-from dtxd.evaluate import run_daemon_for
+from dtxd.experiments.evaluate import run_daemon_for
+from dtxd.runtime.daemon import Daemon
 
 MINUTES, QUICK_MINUTES = 10.0, 0.25
 

@@ -8,9 +8,9 @@ from pathlib import Path
 
 from dtxd.config import Config
 from dtxd.dtxnet.model import TYPES
-from dtxd.eval_report import TARGETS
-from dtxd.evaluate import evaluate
-from dtxd.oracle import OracleConfig
+from dtxd.experiments.eval_report import TARGETS
+from dtxd.experiments.evaluate import evaluate
+from dtxd.experiments.oracle import OracleConfig
 
 MINUTES, QUICK_MINUTES = 0.5, 0.05
 SEEDS = 5  # the eval the issues ask for: --lockstep --seeds 5 --minutes 1

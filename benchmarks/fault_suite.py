@@ -23,10 +23,10 @@ from pathlib import Path
 
 import zenoh
 
-from dtxd.bridge import ZenohConfig, session_config
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon
-from dtxd.dataset import open_run
+from dtxd.offline.dataset import open_run
+from dtxd.runtime.bridge import ZenohConfig, session_config
+from dtxd.runtime.daemon import Daemon
 from dtxd.runtime.threaded import running_in_thread
 from sim.dxl_bus import DxlBusTwin
 

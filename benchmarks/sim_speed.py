@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from dtxd.babble import BabbleConfig, RandomTorque
+from dtxd.runtime.babble import BabbleConfig, RandomTorque
 from sim.world import World
 
 PERIODS = 1500  # 100 s of simulated babbling

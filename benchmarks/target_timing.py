@@ -7,13 +7,13 @@ import time
 
 import numpy as np
 
-from dtxd.bridge import ZenohConfig
-from dtxd.client import request
+from dtxd.clients.client import request
 from dtxd.config import Config
-from dtxd.daemon import Daemon
 from dtxd.dtxnet.model import TYPES
-from dtxd.evaluate import tick_series
-from dtxd.metrics import match, onsets
+from dtxd.experiments.evaluate import tick_series
+from dtxd.experiments.metrics import match, onsets
+from dtxd.runtime.bridge import ZenohConfig
+from dtxd.runtime.daemon import Daemon
 from dtxd.runtime.threaded import running_in_thread
 
 TARGETS, QUICK_TARGETS = 20, 3

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dtxd.dataset import open_run
 from dtxd.dtxnet.data import split_windows
 from dtxd.dtxnet.model import TYPES, DTXNet, DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, compute_losses
+from dtxd.offline.dataset import open_run
 from dtxd.perception.task import SoundCalibration
 
 RUN = Path("data/babble-sim-seed0.zarr")
@@ -28,8 +28,8 @@ BATCHES, QUICK_BATCHES = 20, 3
 def _run_path() -> Path:
     if RUN.exists():
         return RUN
-    from dtxd.collect import collect
     from dtxd.config import Config
+    from dtxd.offline.collect import collect
 
     path = Path("data/bench-short.zarr")
     if not path.exists():

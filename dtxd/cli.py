@@ -52,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--jobs", type=int, help="lockstep runs side by side (default: one per CPU; real time: 1)")
     ev.add_argument("--models", type=Path, default=Path("models"), help="folder of the dtxnet-<type>.pt")
     ev.add_argument("--out", type=Path, default=Path("eval"), help="table, JSON and plots (default eval/)")
-    ev.add_argument("--oracle-samples", type=int, default=48, help="world rollouts per tick of the oracle (48)")
+    ev.add_argument("--oracle-samples", type=int, default=32, help="world rollouts per tick of the oracle (32)")
 
     target = sub.add_parser("target", help="schedule a hit (client of a running daemon)")
     target.add_argument("--volume", type=float, required=True, help="task state o of the hit, 0..2")
@@ -126,7 +126,7 @@ def _expected_errors() -> tuple[type[Exception], ...]:
     Config, dataset and checkpoint errors are ValueErrors. The others come from modules a command
     may never load, so only those already imported are named: `dtxd status` need not load torch.
     """
-    names = {"drivers.base": "DriverError", "dtxd.client": "ClientError", "dtxd.bridge": "BridgeError"}
+    names = {"drivers.base": "DriverError", "dtxd.clients.client": "ClientError", "dtxd.runtime.bridge": "BridgeError"}
     return (ValueError, *(getattr(sys.modules[m], n) for m, n in names.items() if m in sys.modules))
 
 
@@ -162,7 +162,7 @@ def _run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
-    from dtxd.daemon import Daemon
+    from dtxd.runtime.daemon import Daemon
     from dtxd.runtime.logs import tag_with_mode
 
     cfg = _load_config(args)
@@ -185,8 +185,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from dtxd.eval_report import TARGETS
-    from dtxd.evaluate import CONTROLLERS, evaluate
+    from dtxd.experiments.eval_report import TARGETS
+    from dtxd.experiments.evaluate import CONTROLLERS, evaluate
 
     controllers = list(CONTROLLERS) if args.controllers == "all" else args.controllers.split(",")
     if args.controllers == "all" and not args.lockstep:
@@ -197,7 +197,7 @@ def _eval(args: argparse.Namespace) -> int:
         raise ValueError(f"unknown controller or target generation: {', '.join(bad)}")
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    from dtxd.oracle import OracleConfig
+    from dtxd.experiments.oracle import OracleConfig
 
     seeds = list(range(args.seed, args.seed + args.seeds))
     oracle = OracleConfig(samples=args.oracle_samples, seed=args.seed)
@@ -211,7 +211,7 @@ def _eval(args: argparse.Namespace) -> int:
 def _client(args: argparse.Namespace) -> int:
     import json
 
-    from dtxd import client
+    from dtxd.clients import client
 
     zcfg = _load_config(args).zenoh
     if args.command == "watch":
@@ -231,13 +231,13 @@ def _client(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from dtxd import demo
+    from dtxd.experiments import demo
 
     return demo.main(args.out, args.seed)
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from dtxd.collect import collect, print_progress
+    from dtxd.offline.collect import collect, print_progress
 
     cfg = _load_config(args)
     if args.seed is not None:
@@ -254,7 +254,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dtxd.config import store_calibration
-    from dtxd.dataset import open_run
+    from dtxd.offline.dataset import open_run
     from dtxd.perception.task import calibrate
 
     target = args.write or args.config

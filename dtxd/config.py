@@ -21,11 +21,11 @@ import tomlkit
 from drivers.d435_config import D435Config
 from drivers.mic import MicConfig
 from drivers.xm430 import TORQUE_CEILING, XM430Config
-from dtxd.babble import BabbleConfig
-from dtxd.bridge_config import ZenohConfig
 from dtxd.dtxnet.config import ControlConfig, PlannerConfig, TrainConfig
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
+from dtxd.runtime.babble import BabbleConfig
+from dtxd.runtime.bridge_config import ZenohConfig
 
 
 class ConfigError(ValueError):

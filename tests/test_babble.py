@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dtxd.babble import BabbleConfig, RandomTorque
+from dtxd.runtime.babble import BabbleConfig, RandomTorque
 
 
 def test_steps_are_bounded_and_torque_is_clamped() -> None:

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dtxd.babble import BabbleConfig
 from dtxd.cli import main
-from dtxd.dataset import open_run, raw_frames
+from dtxd.offline.dataset import open_run, raw_frames
+from dtxd.runtime.babble import BabbleConfig
 from dtxd.runtime.controllers import Babbling
-from dtxd.safety import SafetyConfig
+from dtxd.runtime.safety import SafetyConfig
 
 
 def test_a_killed_collection_leaves_a_readable_run(killed_run) -> None:

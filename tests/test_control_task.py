@@ -7,7 +7,7 @@ from dtxd.perception.task import SoundCalibration
 from dtxd.runtime.controllers import Silent
 from dtxd.runtime.loop import ControlTask, LockstepClock
 from dtxd.runtime.robot import WorldRobot
-from dtxd.safety import Safety
+from dtxd.runtime.safety import Safety
 
 
 def test_a_failing_listener_is_counted_and_control_goes_on(world) -> None:

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from dtxd.bridge import ZenohConfig, session_config
 from dtxd.cli import main
-from dtxd.client import ClientError, request
+from dtxd.clients.client import ClientError, request
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon
+from dtxd.runtime.bridge import ZenohConfig, session_config
+from dtxd.runtime.daemon import Daemon
 from dtxd.runtime.threaded import running_in_thread
 
 PORT = 17447 + os.getpid() % 1000

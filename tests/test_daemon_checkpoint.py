@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dtxd.bridge import ZenohConfig
 from dtxd.cli import main
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.perception.image import ImageConfig, silhouette
+from dtxd.runtime.bridge import ZenohConfig
+from dtxd.runtime.daemon import Daemon
 from dtxd.runtime.threaded import running_in_thread
 from tests.test_checkpoint import SHIPPED, variant
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from dtxd.bridge import ZenohConfig, session_config
+from dtxd.runtime.bridge import ZenohConfig, session_config
 
 PORT = 18447 + os.getpid() % 1000
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from dtxd.cli import main
-from dtxd.demo import STRIKE_TORQUES, run_demo
+from dtxd.experiments.demo import STRIKE_TORQUES, run_demo
 from sim.world import World
 
 

@@ -11,13 +11,13 @@ import torch
 
 from dtxd.cli import main
 from dtxd.config import load
-from dtxd.dataset import open_run
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.dtxnet.control import ControlConfig, DTXNetController
 from dtxd.dtxnet.data import _clean_starts, split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, evaluate, train
+from dtxd.offline.dataset import open_run
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate, task_loss
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dtxd.config import load
-from dtxd.evaluate import run_one
+from dtxd.experiments.evaluate import run_one
 
 SECONDS = 30.0
 SEEDS = range(5)

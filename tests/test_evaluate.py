@@ -49,7 +49,7 @@ def test_a_tiny_lockstep_eval_over_two_seeds_writes_its_table_json_and_plots(
 
 def test_lockstep_runs_are_deterministic_per_seed(small_model: Path) -> None:
     from dtxd.config import Config
-    from dtxd.evaluate import run_lockstep, tick_series
+    from dtxd.experiments.evaluate import run_lockstep, tick_series
     from dtxd.perception.task import SoundCalibration
 
     cal = SoundCalibration(0.05, 0.2)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from dtxd.metrics import match, score
+from dtxd.experiments.metrics import match, score
 from dtxd.perception.task import onsets, task_loss
 
 

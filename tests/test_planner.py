@@ -13,8 +13,8 @@ from dtxd.dtxnet.config import ControlConfig, PlannerConfig
 from dtxd.runtime.controllers import DTXNet, Ready, dtxnet
 from dtxd.runtime.loop import ControlTask, LockstepClock, TickRecord
 from dtxd.runtime.robot import WorldRobot
-from dtxd.safety import Safety, SafetyConfig
-from dtxd.timeline import make_pattern
+from dtxd.runtime.safety import Safety, SafetyConfig
+from dtxd.runtime.timeline import make_pattern
 
 
 def _run(world, checkpoint: Checkpoint, planner: PlannerConfig, pattern: str, ticks: int) -> list[TickRecord]:

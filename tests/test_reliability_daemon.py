@@ -17,12 +17,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from dtxd.bridge import ZenohConfig, session_config
-from dtxd.client import request
+from dtxd.clients.client import request
 from dtxd.config import Config, DaemonConfig
-from dtxd.daemon import Daemon
+from dtxd.runtime.bridge import ZenohConfig, session_config
+from dtxd.runtime.daemon import Daemon
 from dtxd.runtime.threaded import running_in_thread
-from dtxd.timeline import MAX_PENDING
+from dtxd.runtime.timeline import MAX_PENDING
 from tests.test_daemon_process import Notifications
 
 PORT = 19447 + os.getpid() % 1000

@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from dtxd.babble import BabbleConfig, RandomTorque
 from dtxd.perception.sound import band_peak
+from dtxd.runtime.babble import BabbleConfig, RandomTorque
 from sim.world import World
 
 FS = 48_000

@@ -18,9 +18,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from dtxd.bridge import Bridge, ZenohConfig, dumps, session_config
-from dtxd.client import watch
-from dtxd.commands import parse_pattern, parse_target
+from dtxd.clients.client import watch
+from dtxd.runtime.bridge import Bridge, ZenohConfig, dumps, session_config
+from dtxd.runtime.commands import parse_pattern, parse_target
 from tests.loopback import free_port, wait_for
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from dtxd.babble import BabbleConfig, RandomTorque
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.config import ControlConfig, PlannerConfig
 from dtxd.dtxnet.control import ControlStep, DTXNetController
+from dtxd.runtime.babble import BabbleConfig, RandomTorque
 from dtxd.runtime.robot import Observation
-from dtxd.safety import SafetyConfig
+from dtxd.runtime.safety import SafetyConfig
 
 
 def _hold(u: np.ndarray, horizon: int) -> ControlStep:

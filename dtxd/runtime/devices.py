@@ -16,8 +16,8 @@ from drivers.base import Driver, DriverError, State
 from drivers.d435 import D435Driver
 from drivers.mic import MicDriver
 from drivers.xm430 import XM430Driver
-from dtxd.cache import StateCache
 from dtxd.config import Config
+from dtxd.runtime.cache import StateCache
 
 log = logging.getLogger(__name__)
 FRAME_WAIT = 2.0  # s to wait for the first camera frame and audio before control starts

@@ -26,8 +26,8 @@ import numpy as np
 from dtxd.dtxnet.control import ControlStep, NonFiniteError
 from dtxd.perception.task import onsets
 from dtxd.runtime.robot import BusFault, Observation, Robot
-from dtxd.safety import Safety, excursion
-from dtxd.timeline import Pattern, Timeline, next_horizon
+from dtxd.runtime.safety import Safety, excursion
+from dtxd.runtime.timeline import Pattern, Timeline, next_horizon
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dtxd.dataset import DatasetWriter, Step
+from dtxd.offline.dataset import DatasetWriter, Step
 from dtxd.runtime.loop import TickRecord
 from dtxd.runtime.robot import Observation
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dtxd.dataset import DatasetWriter
+from dtxd.offline.dataset import DatasetWriter
 from dtxd.runtime.recorder import Recorder
 
 

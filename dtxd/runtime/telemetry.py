@@ -6,12 +6,12 @@ import dataclasses
 import time
 from typing import TYPE_CHECKING
 
-from dtxd.bridge import Bridge
+from dtxd.runtime.bridge import Bridge
 from dtxd.runtime.loop import TickRecord
 from dtxd.versions import versions
 
 if TYPE_CHECKING:
-    from dtxd.daemon import Daemon
+    from dtxd.runtime.daemon import Daemon
 
 STATE_KEYS = ("time", "tick", "mode", "reason", "angle", "velocity", "torque", "band_peak")
 NOT_CONTROL_KEYS = ("angle", "velocity", "torque", "band_peak", "hit", "t")  # on state, or not for clients

@@ -15,7 +15,7 @@ from collections import deque
 
 import zenoh
 
-from dtxd.bridge import BridgeError, ZenohConfig, dumps, session_config
+from dtxd.runtime.bridge import BridgeError, ZenohConfig, dumps, session_config
 
 TIMEOUT = 3.0  # s to wait for the daemon's reply
 WATCHED = ("control", "event/hit", "error")  # the keys `watch` shows, a line each

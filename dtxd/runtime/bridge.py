@@ -24,8 +24,8 @@ from pathlib import Path
 
 import zenoh
 
-from dtxd.bridge_config import ZenohConfig
-from dtxd.commands import SCHEMA, CommandError
+from dtxd.runtime.bridge_config import ZenohConfig
+from dtxd.runtime.commands import SCHEMA, CommandError
 
 log = logging.getLogger(__name__)
 COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop")

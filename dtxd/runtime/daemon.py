@@ -22,21 +22,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dtxd.bridge import Bridge
-from dtxd.commands import CommandError, parse_estop, parse_pattern, parse_target
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
-from dtxd.notify import sd_notify
+from dtxd.runtime.bridge import Bridge
+from dtxd.runtime.commands import CommandError, parse_estop, parse_pattern, parse_target
 from dtxd.runtime.controllers import dtxnet
 from dtxd.runtime.devices import Devices, Supervisor, open_devices, wait_for_sensors
 from dtxd.runtime.logs import log_mode
 from dtxd.runtime.loop import Controller, ControlTask, Staleness, TickRecord, WallClock
+from dtxd.runtime.notify import sd_notify
 from dtxd.runtime.recorder import Recorder
 from dtxd.runtime.robot import DriverRobot, Observation
+from dtxd.runtime.safety import EstopLatch, Safety, SafetyConfig
 from dtxd.runtime.storage import estop_path, recording
 from dtxd.runtime.telemetry import publish_tick, status_document
+from dtxd.runtime.timeline import Timeline, TimelineFull, make_pattern
 from dtxd.runtime.trained import trained_settings
-from dtxd.safety import EstopLatch, Safety, SafetyConfig
-from dtxd.timeline import Timeline, TimelineFull, make_pattern
 from dtxd.versions import versions
 
 log = logging.getLogger("dtxd")

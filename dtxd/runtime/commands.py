@@ -12,7 +12,7 @@ import math
 import time
 from dataclasses import dataclass
 
-from dtxd.timeline import MAX_VOLUME, Target
+from dtxd.runtime.timeline import MAX_VOLUME, Target
 
 SCHEMA = 1
 MAX_PAYLOAD = 4096  # bytes

@@ -24,20 +24,20 @@ import numpy as np
 import torch
 
 from dtxd.config import Config
-from dtxd.daemon import Daemon
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
 from dtxd.dtxnet.model import TYPES
-from dtxd.eval_report import STRIP_FOR, plots, table
-from dtxd.metrics import score
-from dtxd.oracle import OracleConfig, OraclePolicy
+from dtxd.experiments.eval_report import STRIP_FOR, plots, table
+from dtxd.experiments.metrics import score
+from dtxd.experiments.oracle import OracleConfig, OraclePolicy
 from dtxd.perception.task import SoundCalibration
 from dtxd.runtime.controllers import Babbling, Silent, dtxnet
+from dtxd.runtime.daemon import Daemon
 from dtxd.runtime.loop import Controller, ControlTask, LockstepClock, TickRecord
 from dtxd.runtime.robot import Observation, WorldRobot
+from dtxd.runtime.safety import Safety, SafetyConfig
 from dtxd.runtime.threaded import running_in_thread
+from dtxd.runtime.timeline import make_pattern
 from dtxd.runtime.trained import trained_settings
-from dtxd.safety import Safety, SafetyConfig
-from dtxd.timeline import make_pattern
 from dtxd.versions import versions
 
 CONTROLLERS = ("silent", "type0", *TYPES, "default", "oracle")  # default: what `dtxd run` runs

@@ -23,13 +23,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from dtxd.config import Config
-from dtxd.dataset import DatasetWriter
+from dtxd.offline.dataset import DatasetWriter
 from dtxd.runtime.controllers import Babbling
 from dtxd.runtime.devices import Supervisor, open_devices, wait_for_sensors
 from dtxd.runtime.loop import ControlTask, LockstepClock, Staleness, TickRecord, WallClock
 from dtxd.runtime.recorder import Recorder
 from dtxd.runtime.robot import DriverRobot, Observation, WorldRobot
-from dtxd.safety import Safety, SafetyConfig
+from dtxd.runtime.safety import Safety, SafetyConfig
 from dtxd.versions import versions
 
 log = logging.getLogger(__name__)

@@ -24,7 +24,7 @@ from dtxd.dtxnet.control import ControlConfig, ControlStep
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration, task_loss
 from dtxd.runtime.robot import Observation, WorldRobot
-from dtxd.safety import Safety, SafetyConfig
+from dtxd.runtime.safety import Safety, SafetyConfig
 from sim.world import World
 
 
@@ -32,7 +32,9 @@ from sim.world import World
 class OracleConfig:
     """How hard the oracle searches each tick."""
 
-    samples: int = 48  # rollouts of the true world per tick, in two rounds
+    # rollouts of the true world per tick, in two rounds; 48 scored alike (Constant 0.0085 vs
+    # 0.0092, Random 0.248 vs 0.283, seed 0) at 1.5 times the cost
+    samples: int = 32
     sigma: float = 0.1  # N m, spread of the first round's perturbations (halved in the second)
     ready: float = 1e-3  # weight per rad^2 of the final angles' distance from the start pose
     seed: int = 0  # of the perturbations

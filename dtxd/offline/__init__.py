@@ -1,0 +1,1 @@
+"""What runs before control: random-torque data collection and the dataset format (training is in dtxnet/)."""
