@@ -19,6 +19,7 @@ BENCHMARKS = (
     "train_speed",
     "control_step",
     "eval_wall",
+    "collect_wall",
     "target_timing",
     "daemon_soak",
     "fault_suite",

@@ -99,6 +99,26 @@ class _Perception:
         v = band_peak(samples, self.sample_rate)
         return v, float(self.calibration.task_state(v)) if self.calibration else math.nan
 
+    def observe(self, t: float, joints, joints_time: float, frame_time: float, image, audio: tuple) -> Observation:
+        """The observation at t: `joints` has angle, velocity and torque; `audio` is (samples or None, age, missing)."""
+        samples, audio_age, audio_missing = audio
+        v, o = self.sound(samples) if samples is not None else (0.0, 0.0)
+        return Observation(
+            t=t,
+            angle=joints.angle,
+            velocity=joints.velocity,
+            torque=joints.torque,
+            joints_time=joints_time,
+            mask=self.mask,
+            flow=self.flow,
+            frame_time=frame_time,
+            image=image,
+            v=v,
+            o=o,
+            audio_age=audio_age,
+            audio_missing=audio_missing,
+        )
+
 
 class DriverRobot:
     """The drivers and the state cache (dtxd.devices.Devices), read at the tick: hardware or twins in real time."""
@@ -118,23 +138,9 @@ class DriverRobot:
         if snap.frame is not None and snap.frame.seq != self._frame_seq:
             self._perception.frame(image)
             self._frame_seq = snap.frame.seq
-        audio = snap.audio
-        v, o = self._perception.sound(audio.samples) if audio is not None else (0.0, 0.0)
-        return Observation(
-            t=t,
-            angle=reading.angle,
-            velocity=reading.velocity,
-            torque=reading.torque,
-            joints_time=joints_time,
-            mask=self._perception.mask,
-            flow=self._perception.flow,
-            frame_time=snap.frame_time,
-            image=image,
-            v=v,
-            o=o,
-            audio_age=audio.age if audio is not None else math.inf,
-            audio_missing=audio.missing if audio is not None else self.window,
-        )
+        a = snap.audio
+        audio = (a.samples, a.age, a.missing) if a is not None else (None, math.inf, self.window)
+        return self._perception.observe(t, reading, joints_time, snap.frame_time, image, audio)
 
     def _read_bus(self, bus):
         lock = self.devices.bus_lock  # the supervisor restarts a failed bus under it: never wait for that
@@ -194,22 +200,7 @@ class WorldRobot:
         image = self.world.render() if self.render else None
         if image is not None:
             self._perception.frame(image)
-        v, o = self._perception.sound(self.audio)
-        return Observation(
-            t=t,
-            angle=js.angle,
-            velocity=js.velocity,
-            torque=js.torque,
-            joints_time=t,
-            mask=self._perception.mask,
-            flow=self._perception.flow,
-            frame_time=t,
-            image=image,
-            v=v,
-            o=o,
-            audio_age=0.0,
-            audio_missing=0,
-        )
+        return self._perception.observe(t, js, t, t, image, (self.audio, 0.0, 0))
 
     def write(self, u: np.ndarray) -> None:
         self.pending = np.asarray(u, dtype=float)
