@@ -37,7 +37,7 @@ def _with(cfg: Config, section: str, **values) -> Config:
 
 def test_the_control_rate_is_saved_and_read_back(tmp_path: Path) -> None:
     assert Checkpoint(variant(tmp_path, control_rate=10.0)).control_rate == 10.0
-    assert Checkpoint(SHIPPED).control_rate is None  # saved before dtxd stored it
+    assert Checkpoint(variant(tmp_path, control_rate=None)).control_rate is None  # as saved before dtxd stored it
 
 
 def test_a_bad_control_rate_is_refused(tmp_path: Path) -> None:

@@ -49,6 +49,7 @@ def test_status_names_the_robot_the_model_and_the_mode(daemon, zcfg) -> None:
     st = request(zcfg, None, "status", None)  # the only daemon alive is found by liveliness
     assert st["ok"] and st["robot"] == "sim" and st["mode"] == "run"
     assert st["model"]["type"] == "3+" and len(st["model"]["sha256"]) == 64
+    assert st["planner"]["preset"] == "ready" and st["controller"] == "DTXNET 3+ + ready posture"
     assert st["drivers"]["bus"]["state"] == "active"
 
 

@@ -49,6 +49,7 @@ def status_document(daemon: Daemon) -> dict:
             "sha256": d.model_hash,
         },
         "trained": d.trained.as_dict(),
+        "planner": dataclasses.asdict(d.cfg.planner) if d.checkpoint else None,
         "pattern": d.pattern.name,
         "estop": d.safety.estopped,
         "pending_targets": len(d.timeline.pending(time.monotonic())),
