@@ -31,3 +31,11 @@ def test_runner_writes_one_json_with_machine_and_versions(tmp_path: Path) -> Non
 def test_runner_names_an_unknown_benchmark() -> None:
     with pytest.raises(SystemExit):
         main(["warp_drive"])
+
+
+def test_collect_wall_times_a_lockstep_collection_that_writes_every_step() -> None:
+    from benchmarks import collect_wall
+
+    r = collect_wall.run(quick=True)
+    assert r["steps"] == r["steps_written"] == 450
+    assert r["wall_s"] > 0 and r["times_real_time"] == pytest.approx(30.0 / r["wall_s"])

@@ -188,6 +188,7 @@ def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, f
         "model": model.name if model else ("the MuJoCo world" if name == "oracle" else None),
         "model_sha256": file_hash(model) if model else None,
         "planner": dataclasses.asdict(cfg.planner) if model else None,
+        "trained_on_steps": sum(d["steps"] for d in Checkpoint(model).data["datasets"]) if model else None,
         "ticks": len(running),
         "overruns": records[-1].overruns if records else 0,
         "latency_ms_p50": float(np.median(compute)),
