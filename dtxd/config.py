@@ -115,7 +115,7 @@ class CollectConfig:
 class DaemonConfig:
     """What the daemon runs and how it judges its sensors."""
 
-    model: str = "models/dtxnet-1-.pt"  # DTXNET checkpoint; with [planner] ready, the default controller
+    model: str = "models/default/dtxnet-1-.pt"  # DTXNET checkpoint; with [planner] ready, the default controller
     pattern: str = "auto"  # target generator at start: constant, random, off; auto: constant with --sim, else off
     stale_joints: float = 0.25  # s: older servo data puts the daemon in safe mode
     stale_frame: float = 0.3  # s: older camera frame, idem

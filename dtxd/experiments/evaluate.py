@@ -56,9 +56,12 @@ def _is_dtxnet(name: str) -> bool:
 
 
 def _model(models: Path, name: str, cfg: Config) -> Path:
-    """The checkpoint a controller runs; the baselines and the oracle take the 3+'s calibration from it."""
+    """The checkpoint a controller runs; the baselines and the oracle take the 3+'s calibration from it.
+
+    `default` is the daemon's own `[daemon] model`, wherever it is; the six types are in `models`.
+    """
     if name == "default":
-        return models / Path(cfg.daemon.model).name
+        return Path(cfg.daemon.model)
     return models / f"dtxnet-{name if name in TYPES else '3+'}.pt"
 
 
