@@ -16,14 +16,20 @@ import numpy as np
 METRICS = ("f1", "score")
 
 
+def _label(row: dict) -> str:
+    """The model's type and the planner preset, e.g. `1-, ready planner`."""
+    kind = row["model"].removeprefix("dtxnet-").removesuffix(".pt")
+    return f"{kind}, {row['planner']['preset']} planner"
+
+
 def points(folders: list[Path], rate: float = 15.0) -> dict[tuple[str, str], list[tuple[float, dict]]]:
-    """(controller, targets) -> [(minutes of data, {metric: (mean, std)})], sorted by minutes."""
+    """(model and planner, targets) -> [(minutes of data, {metric: (mean, std)})], sorted by minutes."""
     runs = [r for f in folders for r in json.loads((f / "results.json").read_text())["results"]]
     grouped: dict[tuple[str, str], dict[float, list[dict]]] = {}
     for r in runs:
         if r.get("trained_on_steps"):
             minutes = r["trained_on_steps"] / rate / 60.0
-            grouped.setdefault((r["controller"], r["targets"]), {}).setdefault(minutes, []).append(r)
+            grouped.setdefault((_label(r), r["targets"]), {}).setdefault(minutes, []).append(r)
     return {
         key: [
             (m, {k: (float(np.mean([r[k] for r in rs])), float(np.std([r[k] for r in rs]))) for k in METRICS})
@@ -42,13 +48,13 @@ def plot(curves: dict, out: Path) -> None:
 
     targets = sorted({t for _, t in curves})
     fig, axes = plt.subplots(len(METRICS), len(targets), figsize=(5 * len(targets), 6), squeeze=False)
-    for (controller, target), pts in sorted(curves.items()):
+    for (label, target), pts in sorted(curves.items()):
         minutes = [m for m, _ in pts]
         for row, metric in enumerate(METRICS):
             ax = axes[row][targets.index(target)]
             mean = np.array([v[metric][0] for _, v in pts])
             std = np.array([v[metric][1] for _, v in pts])
-            ax.errorbar(minutes, mean, yerr=std, marker="o", capsize=3, label=controller)
+            ax.errorbar(minutes, mean, yerr=std, marker="o", capsize=3, label=label)
             ax.set(xlabel="minutes of babbling trained on", ylabel=metric, title=f"{target} targets")
             ax.legend()
     fig.tight_layout()
