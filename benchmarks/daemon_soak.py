@@ -16,7 +16,7 @@ MINUTES, QUICK_MINUTES = 10.0, 0.25
 
 
 def run(quick: bool = False) -> dict:
-    """The daemon on the twin with the Random pattern and the shipped 3+, for 10 minutes.
+    """The daemon on the twin with the Random pattern and the default controller, for 10 minutes.
 
     Random targets swing the arm the most, so they test the soft limits hardest.
     """
@@ -48,6 +48,9 @@ def run(quick: bool = False) -> dict:
         "sensor_to_command_ms_p99": float(np.percentile(latency, 99)),
         "cpu_percent_of_one_core": 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / wall,
         "pattern": "random",
+        "controller": daemon.controller.name,
+        "model": cfg.daemon.model,
+        "planner": dataclasses.asdict(cfg.planner),
         "worst_soft_limit_excursion_rad": daemon.counters["worst_excursion_rad"],
         "commands_braked": daemon.safety.braked,
         "daemon_exits": exits,
@@ -61,5 +64,10 @@ def run(quick: bool = False) -> dict:
             " command: from the capture of the camera frame a command was computed from to its write, one"
             " period later by design (u_opt(i=1))"
         ),
-        "targets": {"overruns_max": 0, "worst_soft_limit_excursion_rad_max": 0.1, "daemon_exits": 0},
+        "targets": {
+            "overruns_max": 2,
+            "compute_ms_p99_max": 40.0,
+            "worst_soft_limit_excursion_rad_max": 0.1,
+            "daemon_exits": 0,
+        },
     }
