@@ -37,6 +37,11 @@ def _parser() -> argparse.ArgumentParser:
             action="store_true",
             help="use [image], [sound] v_thre/v_ref and [collect] rate where they differ from the checkpoint's",
         )
+        q.add_argument(
+            "--status-every",
+            type=float,
+            help="seconds between status lines on stderr (default: 5 on a terminal, off under systemd; 0: off)",
+        )
 
     demo = sub.add_parser("demo", help="scripted swing on the twin: strikes, band peaks, PNGs")
     demo.add_argument("--out", type=Path, default=Path("dtxd-demo"), help="folder for PNG output")
@@ -164,12 +169,18 @@ def _run(args: argparse.Namespace) -> int:
 
     from dtxd.runtime.daemon import Daemon
     from dtxd.runtime.logs import tag_with_mode
+    from dtxd.runtime.statusline import Tally, report
 
     cfg = _load_config(args)
     if getattr(args, "pattern", None):
         cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern=args.pattern))
     daemon = Daemon(cfg, sim=args.sim, seed=args.seed, override_checkpoint=args.override_checkpoint)
     tag_with_mode(daemon)
+    every = args.status_every
+    if every is None:  # systemd's journal gets the mode changes, a person at a terminal a line every 5 s
+        every = 5.0 if sys.stderr.isatty() and "INVOCATION_ID" not in os.environ else 0.0
+    tally = Tally()
+    daemon.tick_listeners.append(tally)
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -178,7 +189,10 @@ def _run(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, stop.set)
         if getattr(args, "seconds", None):
             loop.call_later(args.seconds, stop.set)
+        reporting = asyncio.create_task(report(daemon, tally, every, stop)) if every > 0 else None
         await daemon.run(stop)
+        if reporting is not None:
+            await reporting
 
     asyncio.run(main())
     return 0
