@@ -13,7 +13,8 @@ from dtxd.experiments.eval_report import TARGETS
 from dtxd.experiments.evaluate import evaluate
 from dtxd.experiments.oracle import OracleConfig
 
-CONTROLLERS = ["silent", "type0", *TYPES]
+# The issue's set (silent, Type 0, the six types) plus the default controller: an upper bound.
+CONTROLLERS = ["silent", "type0", *TYPES, "default"]
 MODELS = Path("models")
 
 
@@ -25,13 +26,18 @@ def _timed(controllers: list[str], minutes: float, seeds: list[int], jobs: int, 
     return time.monotonic() - started
 
 
-def run(quick: bool = False) -> dict:
-    """The two wall times, measured, not estimated: `--quick` shortens the runs to 3 s and 1 seed."""
+def run(quick: bool = False, out: Path | None = None) -> dict:
+    """The two wall times, measured: `--quick` shortens the runs to 3 s and 1 seed.
+
+    With `out` the evals stay there (the controllers in `out`, the oracle in `out/oracle`), as
+    `docs/results` is made.
+    """
     minutes, seeds = (0.05, [0]) if quick else (1.0, list(range(5)))
     jobs = os.cpu_count() or 1
-    with tempfile.TemporaryDirectory() as out:
-        controllers_s = _timed(CONTROLLERS, minutes, seeds, jobs, Path(out) / "controllers")
-        oracle_s = _timed(["oracle"], minutes, seeds, jobs, Path(out) / "oracle")
+    with tempfile.TemporaryDirectory() as scratch:
+        folder = out or Path(scratch)
+        controllers_s = _timed(CONTROLLERS, minutes, seeds, jobs, folder)
+        oracle_s = _timed(["oracle"], minutes, seeds, jobs, folder / "oracle")
     return {
         "command": f"dtxd eval --lockstep --jobs {jobs} --seeds {len(seeds)} --minutes {minutes:g}",
         "controllers": CONTROLLERS,
