@@ -85,9 +85,10 @@ def test_the_override_takes_the_configs_values_with_a_warning(tmp_path: Path, ca
     assert "[image] threshold = 50 differs from the checkpoint's 40" in caplog.text
 
 
-def test_an_old_checkpoint_takes_the_configs_rate_with_a_warning(caplog) -> None:
+def test_an_old_checkpoint_takes_the_configs_rate_with_a_warning(tmp_path: Path, caplog) -> None:
+    old = Checkpoint(variant(tmp_path, control_rate=None))  # as saved before dtxd stored the rate
     with caplog.at_level(logging.WARNING, logger="dtxd"):
-        got = trained_settings(_with(Config(), "collect", rate=12.0), Checkpoint(SHIPPED))
+        got = trained_settings(_with(Config(), "collect", rate=12.0), old)
     assert got.rate == 12.0 and "does not store its control rate" in caplog.text
 
 
