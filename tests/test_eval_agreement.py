@@ -29,7 +29,7 @@ def test_real_time_agrees_with_lockstep_within_the_seeds_spread(controller: str)
     mean, spread = lockstep.mean(axis=0), lockstep.std(axis=0)
     # One real-time run against five lockstep seeds: three spreads (a five-seed spread is itself
     # uncertain; two failed once on Type 0, 64 hits/min against 40 +- 12), never tighter than 2
-    # hits a minute and 0.05 in score. A clock off by a period would move far more.
+    # hits a minute and 0.05 in score.
     allowed = np.maximum(3 * spread, [2.0, 0.05])
     assert np.all(np.abs(real_time - mean) <= allowed), (
         f"{controller}: real time (hits/min, score) {real_time} vs lockstep {mean} +- {spread}"
