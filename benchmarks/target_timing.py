@@ -17,15 +17,16 @@ from dtxd.runtime.daemon import Daemon
 from dtxd.runtime.threaded import running_in_thread
 
 TARGETS, QUICK_TARGETS = 20, 3
-QUICK_TYPES = ("3+",)
+QUICK_TYPES = ("default",)
 NEAR = 4  # steps: an onset further from an asked tick is not its hit
 EVERY = 2.0  # s between asked hits, as the paper's Constant pattern
 ZENOH = ZenohConfig(listen=("tcp/127.0.0.1:7452",))
 
 
-def _one(model: str, n: int) -> dict:
-    """One checkpoint: n hits asked over Zenoh, 2 s apart, and where the measured onsets fell."""
+def _one(model: str | None, n: int) -> dict:
+    """One checkpoint (None: the daemon's default): n hits asked over Zenoh, 2 s apart, and where the onsets fell."""
     cfg = Config()
+    model = model or cfg.daemon.model
     cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, model=model, pattern="off"), zenoh=ZENOH)
     daemon = Daemon(cfg, sim=True, seed=0)
     records: list = []
@@ -39,6 +40,7 @@ def _one(model: str, n: int) -> dict:
     near = [hits[np.abs(hits - a) <= NEAR] - a for a in asked]
     offsets = [int(d[np.argmin(np.abs(d))]) for d in near if len(d)]
     return {
+        "model": model,
         "asked": len(asked),
         "hit_within_1_step": len(match(asked, hits, 1)) / len(asked),
         "hit_within_2_steps": len(match(asked, hits, 2)) / len(asked),
@@ -48,10 +50,14 @@ def _one(model: str, n: int) -> dict:
 
 
 def run(quick: bool = False) -> dict:
-    """Each shipped type drives the twin (pattern off); `dtxd target --volume 1 --in 1` every 2 s."""
-    types = QUICK_TYPES if quick else TYPES
+    """The default controller and each shipped type drive the twin (pattern off); `dtxd target --volume 1 --in 1` every 2 s.
+
+    All run under the config's planner (`ready` by default); the default is `[daemon] model`.
+    """
+    types = QUICK_TYPES if quick else ("default", *TYPES)
     n = QUICK_TARGETS if quick else TARGETS
     return {
-        "per_type": {t: _one(f"models/dtxnet-{t}.pt", n) for t in types},
-        "targets": {"hit_within_2_steps_min": 1.0},
+        "per_type": {t: _one(None if t == "default" else f"models/dtxnet-{t}.pt", n) for t in types},
+        "planner": dataclasses.asdict(Config().planner),
+        "targets": {"default_hit_within_1_step_min": 0.8},
     }

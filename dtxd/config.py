@@ -50,6 +50,7 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "image.farneback[5]": (0.5, 3.0, "poly sigma"),
     "sound.v_thre": (1e-12, 1e12, "band peak"),
     "sound.v_ref": (1e-12, 1e12, "band peak"),
+    "sound.lockstep_delay": (0.0, 0.2, "s"),
     "babble.du_max": (0.001, TORQUE_CEILING, "N m"),
     "babble.u_min": _TQ,
     "babble.u_max": _TQ,
@@ -90,6 +91,9 @@ class SoundConfig:
     window: int = 3200  # samples of the FFT window that ends at each tick (1/15 s at 48 kHz)
     v_thre: float | None = None  # band peak that counts as a hit; None: not calibrated yet
     v_ref: float | None = None  # band peak that reads as o = 1
+    # s a lockstep run's window ends before the tick: the real-time path hears the drum this much
+    # later than the world strikes it (the twin rig's physics chunks, the mic's ADC slots, PortAudio)
+    lockstep_delay: float = 0.0
 
     def calibration(self) -> SoundCalibration | None:
         """The calibration, or None before `dtxd calibrate` has run."""

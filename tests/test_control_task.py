@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
-from dtxd.runtime.controllers import Silent
+from dtxd.runtime.babble import BabbleConfig
+from dtxd.runtime.controllers import Babbling, Silent
 from dtxd.runtime.loop import ControlTask, LockstepClock
 from dtxd.runtime.robot import WorldRobot
 from dtxd.runtime.safety import Safety
@@ -24,3 +25,27 @@ def test_a_failing_listener_is_counted_and_control_goes_on(world) -> None:
     assert [r.tick for r in seen] == [0, 1, 2, 3, 4] and all(r.mode == "run" for r in seen)
     assert abs(world.time - 4 / 15) < 1e-5  # four periods stepped (40 substeps of 1/600 s); the fifth is pending
     assert task.counters.overruns == 0  # lockstep never overruns
+
+
+def _band_peaks(delay: float, ticks: int, seed: int = 3) -> list[float]:
+    """v per tick of the babbling walk on a fresh world, hearing the drum `delay` s late."""
+    from sim.world import World
+
+    world = World(seed=seed)
+    try:
+        robot = WorldRobot(world, ImageConfig(), SoundCalibration(0.05, 0.2), 3200, render=False, audio_delay=delay)
+        task = ControlTask(robot, Babbling(BabbleConfig(), seed, 8), Safety(), LockstepClock(), 15.0, 8)
+        seen: list[float] = []
+        task.listeners.append(lambda record, obs: seen.append(obs.v))
+        task.run(ticks=ticks)
+        return seen
+    finally:
+        world.close()
+
+
+def test_a_lockstep_audio_delay_of_one_period_hears_each_window_one_tick_late() -> None:
+    # 3200 samples at 48 kHz are one 15 Hz period, so the delayed window is the tick before's window
+    on_time, late = _band_peaks(0.0, 60), _band_peaks(1 / 15, 60)
+    assert max(on_time) > 10 * min(on_time)  # the walk struck the drum: there is something to shift
+    assert late[0] == on_time[0]  # tick 0: no sound yet on either
+    assert late[1:] == on_time[:-1]

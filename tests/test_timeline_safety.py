@@ -94,16 +94,28 @@ def test_a_fast_arm_is_braked_before_its_soft_limit_and_a_slow_one_is_not() -> N
     np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([-1.0, 0.0])), [0.2, 0.1])
 
 
+def test_a_swing_whose_velocity_reads_slow_is_braked_from_how_far_it_moved() -> None:
+    # Ticks 4764-4765 of a lockstep Random run (seed 0) that went 0.37 rad past the shoulder's
+    # limit: the shoulder moved 0.2 rad in a period (-2.9 rad/s), the link's swing read -0.08 rad/s.
+    s = Safety(SafetyConfig())
+    angle, velocity, before = np.array([-1.153, -0.979]), np.array([-0.08, 2.07]), np.array([-0.957, -0.944])
+    u = np.array([-0.3, -0.3])
+    np.testing.assert_allclose(s.filter(u, angle, velocity), u)  # on the reading alone: no brake
+    np.testing.assert_allclose(s.filter(u, angle, velocity, before), [0.3, 0.0])  # full torque back
+    assert s.braked == 1
+
+
 def test_the_brake_keeps_full_torque_pushes_within_a_tenth_of_a_radian_of_the_soft_limits(world) -> None:
     # The worst case for the brake: full torque, in random directions held 1.3 s each, for 60 s.
     cfg, rng = SafetyConfig(), np.random.default_rng(0)
-    s, worst = Safety(cfg), 0.0
+    s, worst, before = Safety(cfg), 0.0, None
     for k in range(900):
         if k % 20 == 0:
             u = rng.choice([-0.3, 0.3], 2)
         js = world.joint_state()
         worst = max(worst, excursion(js.angle, cfg))
-        world.step(s.filter(u, js.angle, js.velocity))
+        world.step(s.filter(u, js.angle, js.velocity, before))
+        before = js.angle
     assert worst <= 0.1
     assert s.braked > 0
 

@@ -94,7 +94,7 @@ def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle,
     checkpoint = Checkpoint(_model(models, name, cfg)) if _is_dtxnet(name) else None
     trained = trained_settings(cfg, checkpoint)  # a DTXNET runs with what it was trained with, as in the daemon
     calibration = trained.calibration or calibration
-    robot = WorldRobot(world, trained.image, calibration, cfg.sound.window)
+    robot = WorldRobot(world, trained.image, calibration, cfg.sound.window, audio_delay=cfg.sound.lockstep_delay)
     if name == "oracle":
         controller = OraclePolicy(robot, cfg, calibration, oracle)
     else:

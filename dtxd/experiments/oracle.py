@@ -61,9 +61,11 @@ class Oracle:
         calibration: SoundCalibration,
         window: int,
         config: OracleConfig,
+        delay: int = 0,
     ) -> None:
         config.check(control)
         self.control, self.calibration, self.window, self.config = control, calibration, window, config
+        self._kept = window + delay  # samples: the heard window and, after it, the ones not heard yet
         # The rollouts pass each command through the same safety layer as the real ones.
         self._safety = Safety(safety)
         self._sim, self._base = World(world.params), World(world.params)
@@ -71,6 +73,7 @@ class Oracle:
         c = control
         self._levels = np.linspace(c.u_min, c.u_max, c.N1 - 1)
         self._previous = np.zeros((c.T_control, 2))
+        self._angle_now = np.zeros(2)  # the world's angles at the tick being planned
 
     def _first_step(self, world: World, audio: np.ndarray, u0: np.ndarray) -> tuple[np.ndarray, float]:
         """Step the base copy of `world` through u(0), the command already applied; the heard window and o(1).
@@ -79,23 +82,31 @@ class Oracle:
         """
         base = self._base
         base.copy_from(world)
+        self._angle_now = world.joint_state().angle  # what the brake of the first rollout step compares with
         base.step(u0)
-        heard = np.concatenate([audio[-self.window :], base.pull_audio()])[-self.window :]
-        return heard, self.calibration.task_state(band_peak(heard, world.params.sound.sample_rate))
+        heard = np.concatenate([audio[-self._kept :], base.pull_audio()])[-self._kept :]
+        return heard, self._task_state(heard)
+
+    def _task_state(self, heard: np.ndarray) -> float:
+        """o of the window heard, which ends the delay before the newest samples (`WorldRobot`)."""
+        return self.calibration.task_state(band_peak(heard[: self.window], self._base.params.sound.sample_rate))
 
     def predict(self, heard: np.ndarray, o_first: float, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """o(1..T) of the sequence u (T, motors), and the final angles, from the base copy after u(0).
 
         `heard` and `o_first` are what `_first_step` returned.
         """
-        sim, fs = self._sim, self._base.params.sound.sample_rate
+        sim = self._sim
         sim.copy_from(self._base)
         o = np.zeros(len(u))
         o[0] = o_first
+        before = self._angle_now
         for i in range(1, len(u)):
-            sim.step(self._safety.filter(u[i], *_angle_velocity(sim)))
-            heard = np.concatenate([heard, sim.pull_audio()])[-self.window :]
-            o[i] = self.calibration.task_state(band_peak(heard, fs))
+            js = sim.joint_state()
+            sim.step(self._safety.filter(u[i], js.angle, js.velocity, before))
+            before = js.angle
+            heard = np.concatenate([heard, sim.pull_audio()])[-self._kept :]
+            o[i] = self._task_state(heard)
         return o, sim.joint_state().angle
 
     def _candidates(self, u0: np.ndarray, n: int, centre: np.ndarray, sigma: float) -> np.ndarray:
@@ -168,16 +179,11 @@ class OraclePolicy:
 
     def __init__(self, robot: WorldRobot, cfg: Config, calibration: SoundCalibration, oracle: OracleConfig) -> None:
         self.robot = robot
-        self.planner = Oracle(robot.world, cfg.control, SafetyConfig.of(cfg), calibration, cfg.sound.window, oracle)
+        safety, window = SafetyConfig.of(cfg), cfg.sound.window
+        self.planner = Oracle(robot.world, cfg.control, safety, calibration, window, oracle, robot.delay)
 
     def reset(self) -> None:
         """The plan carries over: the oracle always knows the world."""
 
     def step(self, obs: Observation, horizon: np.ndarray, applied: np.ndarray) -> ControlStep:
         return self.planner.step(self.robot.world, self.robot.audio, applied, horizon)
-
-
-def _angle_velocity(world: World) -> tuple[np.ndarray, np.ndarray]:
-    """What the safety layer reads of a world: the motors' angles and velocities."""
-    js = world.joint_state()
-    return js.angle, js.velocity

@@ -107,7 +107,8 @@ def _robot(cfg: Config, sim: bool, lockstep: bool) -> Iterator[tuple]:
         world = World(seed=cfg.collect.seed)
         try:
             # With camera workers, _camera renders the frames beside the loop instead of in it.
-            robot = WorldRobot(world, cfg.image, calibration, window, render=cfg.collect.camera_workers == 0)
+            render, delay = cfg.collect.camera_workers == 0, cfg.sound.lockstep_delay
+            robot = WorldRobot(world, cfg.image, calibration, window, render=render, audio_delay=delay)
             yield robot, robot.background, LockstepClock(), lambda: 0
         finally:
             world.close()

@@ -161,6 +161,7 @@ class ControlTask:
         self._inputs_time = math.nan
         self._model_error = ""
         self._o, self._hit = 0.0, False  # o of the tick before, for its onsets
+        self._joints_before: tuple[np.ndarray, float] | None = None  # angles and read time, for the brake
 
     def run(self, ticks: int | None = None, stop: threading.Event | None = None) -> None:
         """Tick until `ticks` have run or `stop` is set."""
@@ -222,14 +223,14 @@ class ControlTask:
         elif stale:  # the servo data still brakes a fast arm, unless it is what went stale
             self._set_mode("safe", stale)
             self.counters.safe_ticks += 1
-            u = hold if "servo" in stale else self.safety.filter(hold, obs.angle, obs.velocity)
+            u = hold if "servo" in stale else self._filter(hold, obs)
         elif self._model_error:
             self._set_mode("error", self._model_error)
             self.counters.error_ticks += 1
-            u = self.safety.filter(hold, obs.angle, obs.velocity)
+            u = self._filter(hold, obs)
         else:
             self._set_mode("run")
-            u = self.safety.filter(self._plan, obs.angle, obs.velocity)
+            u = self._filter(self._plan, obs)
         try:
             self.robot.write(u)
         except BusFault as exc:
@@ -282,6 +283,12 @@ class ControlTask:
             overruns=self.counters.overruns,
             excursion_rad=self._excursion(obs) if obs is not None else math.nan,
         )
+
+    def _filter(self, u: np.ndarray, obs: Observation) -> np.ndarray:
+        """u through the safety layer at the observed joints, with the angles of one period before if read."""
+        before, self._joints_before = self._joints_before, (obs.angle, obs.joints_time)
+        one_period = before is not None and obs.joints_time - before[1] < 1.5 / self.rate  # not across a skip
+        return self.safety.filter(u, obs.angle, obs.velocity, before[0] if one_period else None)
 
     def _excursion(self, obs: Observation) -> float:
         return excursion(obs.angle, self.safety.config)

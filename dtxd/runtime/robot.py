@@ -178,29 +178,37 @@ class WorldRobot:
     `read(t)` first advances the world to t with the pending command, so that the controller's
     update sees the world at t with u_opt(i=0) still to be applied, as in real time. With
     `render` off the camera is skipped (no image, mask or flow): most of a tick's cost for a
-    controller that plans on joints alone.
+    controller that plans on joints alone. The audio window ends `audio_delay` s before t
+    (`[sound] lockstep_delay`), as late as the real-time path hears the drum.
     """
 
     def __init__(
-        self, world, image: ImageConfig, calibration: SoundCalibration | None, window: int, render: bool = True
+        self,
+        world,
+        image: ImageConfig,
+        calibration: SoundCalibration | None,
+        window: int,
+        render: bool = True,
+        audio_delay: float = 0.0,
     ) -> None:
         self.world, self.window, self.render = world, window, render
         self.motors = 2
         self.period = 1.0 / world.params.control_rate
         self.background = world.render_background()
         self._perception = _Perception(self.background, image, calibration, world.params.sound.sample_rate)
-        self.audio = np.zeros(window, np.float32)  # the window ending at the world's time
+        self.delay = round(audio_delay * world.params.sound.sample_rate)  # samples
+        self.audio = np.zeros(window + self.delay, np.float32)  # the heard window, then the delay's samples
         self.pending = np.zeros(self.motors)
 
     def read(self, t: float) -> Observation:
         while self.world.time < t - 0.5 * self.period:
             self.world.step(self.pending)
-            self.audio = np.concatenate([self.audio, self.world.pull_audio()])[-self.window :]
+            self.audio = np.concatenate([self.audio, self.world.pull_audio()])[-len(self.audio) :]
         js = self.world.joint_state()
         image = self.world.render() if self.render else None
         if image is not None:
             self._perception.frame(image)
-        return self._perception.observe(t, js, t, t, image, (self.audio, 0.0, 0))
+        return self._perception.observe(t, js, t, t, image, (self.audio[: self.window], 0.0, 0))
 
     def write(self, u: np.ndarray) -> None:
         self.pending = np.asarray(u, dtype=float)
