@@ -94,15 +94,34 @@ def test_a_fast_arm_is_braked_before_its_soft_limit_and_a_slow_one_is_not() -> N
     np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([-1.0, 0.0])), [0.2, 0.1])
 
 
-def test_a_swing_whose_velocity_reads_slow_is_braked_from_how_far_it_moved() -> None:
+def test_near_a_soft_limit_a_swing_whose_velocity_reads_slow_is_braked_from_how_far_it_moved() -> None:
     # Ticks 4764-4765 of a lockstep Random run (seed 0) that went 0.37 rad past the shoulder's
     # limit: the shoulder moved 0.2 rad in a period (-2.9 rad/s), the link's swing read -0.08 rad/s.
     s = Safety(SafetyConfig())
     angle, velocity, before = np.array([-1.153, -0.979]), np.array([-0.08, 2.07]), np.array([-0.957, -0.944])
     u = np.array([-0.3, -0.3])
-    np.testing.assert_allclose(s.filter(u, angle, velocity), u)  # on the reading alone: no brake
+    np.testing.assert_allclose(s.filter(u, angle, velocity), [0.0, -0.3])  # the reading alone: no brake
     np.testing.assert_allclose(s.filter(u, angle, velocity, before), [0.3, 0.0])  # full torque back
     assert s.braked == 1
+    # Tick 1052 of seed 1: creeping at -1.07 rad/s per the angles, read as +1.39 (away from the limit).
+    angle, velocity, before = np.array([-1.153, -0.769]), np.array([1.39, 2.38]), np.array([-1.082, -0.767])
+    np.testing.assert_allclose(s.filter(u, angle, velocity, before), [0.3, 0.0])
+    assert s.braked == 2
+    # Further in, a strike towards the shoulder's upper limit goes by the reading, 2.0 rad/s, and
+    # stops short of the limit; on the 2.2 rad/s it moved it would have been braked mid-swing.
+    angle, velocity, before = np.array([0.01, -0.3]), np.array([2.0, 0.0]), np.array([0.01 - 2.2 / 15, -0.3])
+    np.testing.assert_allclose(s.filter(np.array([0.06, 0.0]), angle, velocity, before), [0.06, 0.0])
+    assert s.braked == 2
+
+
+def test_near_a_soft_limit_no_torque_pushes_towards_it() -> None:
+    s = Safety(SafetyConfig())  # brake_zone 0.3 rad: the shoulder's upper limit is 0.6
+    still = np.zeros(2)
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), np.array([0.45, 0.0]), still), [0.0, 0.1])
+    np.testing.assert_allclose(s.filter(np.array([-0.2, 0.1]), np.array([0.45, 0.0]), still), [-0.2, 0.1])
+    np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), np.array([0.25, 0.0]), still), [0.2, 0.1])
+    off = Safety(SafetyConfig(brake=False))  # collection babbles as the paper does, right up to the limit
+    np.testing.assert_allclose(off.filter(np.array([0.2, 0.1]), np.array([0.45, 0.0]), still), [0.2, 0.1])
 
 
 def test_the_brake_keeps_full_torque_pushes_within_a_tenth_of_a_radian_of_the_soft_limits(world) -> None:

@@ -28,6 +28,7 @@ class SafetyConfig:
     brake_decel: float = 5.0  # rad/s^2 the arm is assumed to stop at, braked at full torque (measured: 30+)
     brake_lead: float = 1.0  # control periods before a brake command takes effect
     brake: bool = True  # the velocity-aware brake; collection turns it off to babble as the paper does
+    brake_zone: float = 0.3  # rad inside a soft limit: no torque towards it, and the angle moved also brakes
     whip_speed: float = 3.0  # rad/s: while one joint brakes, the others are braked above this speed
     period: float = 1.0 / 15.0  # s, the control period
     safe_torque: float = 0.0  # N m held in safe mode (stale sensors)
@@ -105,31 +106,16 @@ class Safety:
     ) -> np.ndarray:
         """The command to send for the optimiser's `u` at these joint angles (rad) and velocities (rad/s).
 
-        `angle_before`, the angles one control period earlier, gives the brake a second velocity:
-        the flexible links make a single velocity reading swing in sign mid-swing (a 3 rad/s
-        swing read as -0.1), and braking on either estimate held the worst excursion of a 10-min
-        Random run from 0.37 rad to 0.08.
+        `angle_before` holds the angles one control period earlier (None: not read). Issue 10 has
+        the measurements behind the brake's rules.
         """
         c = self.config
         if self.estopped:
             return np.zeros_like(u)
         out = np.clip(np.nan_to_num(np.asarray(u, dtype=float), nan=0.0), -c.torque_limit, c.torque_limit)
         lo, hi = np.asarray(c.theta_min), np.asarray(c.theta_max)
-        toward = np.zeros(len(out), int)
         if c.brake:
-            toward = self._heading_past(angle, velocity, lo, hi)
-            if angle_before is not None:
-                moved = (np.asarray(angle, dtype=float) - np.asarray(angle_before, dtype=float)) / c.period
-                toward = np.where(toward != 0, toward, self._heading_past(angle, moved, lo, hi))
-        if toward.any():
-            # A joint heading for its limit gets full torque away from it. The others are braked
-            # when fast (a swinging elbow drags the shoulder past its limit against the shoulder's
-            # full torque), else left unpowered: the links make slow velocity readings swing in
-            # sign, and braking on them would shake the arm towards its limits.
-            omega = np.nan_to_num(np.asarray(velocity, dtype=float))
-            whip = np.where(np.abs(omega) > c.whip_speed, -np.sign(omega), 0.0)
-            out = np.where(toward != 0, -toward, whip) * c.torque_limit
-            self.braked += 1
+            out = self._brake(out, np.asarray(angle, dtype=float), velocity, angle_before, lo, hi)
         # Past a soft limit the command must point back inside, at least push_back strong.
         out = np.where(angle > hi, np.minimum(out, -c.push_back), out)
         out = np.where(angle < lo, np.maximum(out, c.push_back), out)
@@ -137,10 +123,34 @@ class Safety:
             self.clamped += 1
         return out
 
-    def _heading_past(self, angle: np.ndarray, velocity: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """Per joint: +1 (-1) if, braked from the next period on, it would stop past its upper (lower) limit."""
+    def _brake(self, out, angle, velocity, angle_before, lo, hi) -> np.ndarray:
+        """The velocity-aware part: brake a joint that could not stop inside its limit, and never push at a near one."""
         c = self.config
         omega = np.nan_to_num(np.asarray(velocity, dtype=float))
+        toward = self._heading_past(angle, omega, lo, hi)
+        near = (angle > hi - c.brake_zone) | (angle < lo + c.brake_zone)
+        if angle_before is not None:
+            # The flexible links make one reading swing in sign or fall short mid-swing (a shoulder
+            # at -2.9 rad/s read as -0.08), so near a limit the angle moved per period counts too.
+            # Not further in: there it would brake strikes that stop well short of the limit.
+            moved = (angle - np.asarray(angle_before, dtype=float)) / c.period
+            toward = np.where(toward != 0, toward, self._heading_past(angle, np.where(near, moved, 0.0), lo, hi))
+        if toward.any():
+            # A joint heading for its limit gets full torque away from it. The others are braked
+            # when fast (a swinging elbow drags the shoulder past its limit against the shoulder's
+            # full torque), else left unpowered: the links make slow velocity readings swing in
+            # sign, and braking on them would shake the arm towards its limits.
+            whip = np.where(np.abs(omega) > c.whip_speed, -np.sign(omega), 0.0)
+            out = np.where(toward != 0, -toward, whip) * c.torque_limit
+            self.braked += 1
+        # Near a limit no torque towards it: from rest, the motor side covers 0.26 rad in one period
+        # at full torque, faster than any velocity shows.
+        out = np.where(angle > hi - c.brake_zone, np.minimum(out, 0.0), out)
+        return np.where(angle < lo + c.brake_zone, np.maximum(out, 0.0), out)
+
+    def _heading_past(self, angle: np.ndarray, velocity: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Per joint: +1 (-1) if, braked from the next period on, it would stop past its upper (lower) limit."""
+        c, omega = self.config, velocity
         stop = angle + omega * c.brake_lead * c.period + omega * np.abs(omega) / (2 * c.brake_decel)
         return np.where((stop > hi) & (omega > 0), 1, 0) - np.where((stop < lo) & (omega < 0), 1, 0)
 
