@@ -99,6 +99,13 @@ def _parser() -> argparse.ArgumentParser:
     collect.add_argument("--seed", type=int, help="seed of the random walk and the twin (default [collect] seed)")
     collect.add_argument("--out", type=Path, help="dataset path (default: <[collect] out>/babble-<time>.zarr)")
     collect.add_argument(
+        "--controller", type=Path, metavar="MODEL", help="record a DTXNET checkpoint's control instead of babbling"
+    )
+    collect.add_argument("--targets", default="random", help="with --controller: constant or random (default random)")
+    collect.add_argument(
+        "--noise", type=float, default=0.0, help="with --controller: N m of Gaussian exploration noise"
+    )
+    collect.add_argument(
         "--rerun",
         nargs="?",
         const="",
@@ -280,18 +287,24 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _collect(args: argparse.Namespace) -> int:
     from dtxd import progress
-    from dtxd.offline.collect import collect
+    from dtxd.offline.collect import ControlRun, collect
     from dtxd.viewing.recording import rrd_path
 
     cfg = _load_config(args)
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, collect=dataclasses.replace(cfg.collect, seed=args.seed))
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = args.out or Path(cfg.collect.out) / f"babble-{'sim-' if args.sim else ''}{stamp}.zarr"
+    kind = "babble" if args.controller is None else f"control-{args.targets}"
+    out = args.out or Path(cfg.collect.out) / f"{kind}-{'sim-' if args.sim else ''}{stamp}.zarr"
+    control = None
+    if args.controller is not None:
+        control = ControlRun(args.controller, args.targets, args.noise)
+    elif args.noise or args.targets != "random":
+        raise ValueError("--targets and --noise choose what a --controller does: give --controller MODEL")
     rerun = rrd_path(args.rerun, out.with_suffix(".rrd"), out.stem) if args.rerun is not None else None
     out.parent.mkdir(parents=True, exist_ok=True)
     with progress.ticks("collect") as show:
-        collect(cfg, out, sim=args.sim, steps=args.steps, progress=show, lockstep=args.lockstep, rerun=rerun)
+        collect(cfg, out, args.sim, args.steps, show, args.lockstep, rerun, control)
     print(out)
     if rerun is not None:
         print(rerun)

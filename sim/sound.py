@@ -54,7 +54,7 @@ class DrumSynth:
         self._pending = later
         out = self._noise(n, joint_speed, torque)
         if excitation.any() or np.abs(self._zi).max() > _SILENT:
-            from scipy.signal import lfilter  # here: scipy.signal takes 2 s to import, and renderers never need it
+            lfilter = drum_filter()
 
             for k in range(len(self._zi)):
                 y, self._zi[k] = lfilter(self._b[k], self._a[k], excitation, zi=self._zi[k])
@@ -72,3 +72,14 @@ class DrumSynth:
         phase = self._whine_phase + step * np.arange(n)
         self._whine_phase = float((phase[-1] + step) % (2.0 * np.pi))
         return noise + whine_amp * np.sin(phase)
+
+
+def drum_filter():
+    """scipy's lfilter, imported on first use: scipy.signal takes 2 s to import, and renderers never need it.
+
+    Whatever runs the world in real time calls this first (`TwinRig`), or the first strike would
+    stall the world for that long.
+    """
+    from scipy.signal import lfilter
+
+    return lfilter

@@ -84,3 +84,26 @@ def test_a_wrong_serial_port_is_named(tmp_path: Path, capsys) -> None:
     assert main(["--config", str(cfg), "collect", "--steps", "10", "--out", str(tmp_path / "x.zarr")]) == 2
     assert "/dev/ttyUSB-missing" in capsys.readouterr().err
     assert not (tmp_path / "x.zarr").exists()
+
+
+def test_a_controller_run_records_the_default_model_striking_constant_targets(tmp_path: Path) -> None:
+    out, model = tmp_path / "control.zarr", "models/default/dtxnet-1-.pt"
+    args = ["collect", "--sim", "--lockstep", "--steps", "75", "--seed", "100", "--controller", model]
+    assert main([*args, "--targets", "constant", "--out", str(out)]) == 0
+    run = open_run(out)
+    assert run.n_steps == 75 and run.attrs["controller"]["targets"] == "constant"
+    assert run.attrs["controller"]["name"] == "DTXNET 1- + ready posture"
+    o = run.arrays["o"]
+    assert 2 <= np.sum((o[1:] > 0) & (o[:-1] == 0)) <= 4  # 5 s of a hit every 2 s, struck
+    assert np.abs(run.arrays["command"]).max() <= SafetyConfig().torque_limit + 1e-6
+    noisy = tmp_path / "noisy.zarr"
+    assert main([*args, "--targets", "constant", "--noise", "0.05", "--out", str(noisy)]) == 0
+    assert open_run(noisy).attrs["controller"]["name"].endswith("+ noise 0.05 N m")
+    assert not np.array_equal(open_run(noisy).arrays["command"], run.arrays["command"])
+
+
+def test_exploration_noise_without_a_controller_is_refused(tmp_path: Path, capsys) -> None:
+    args = ["collect", "--sim", "--lockstep", "--steps", "5", "--noise", "0.1", "--out", str(tmp_path / "x.zarr")]
+    assert main(args) == 2
+    assert "give --controller MODEL" in capsys.readouterr().err
+    assert not (tmp_path / "x.zarr").exists()

@@ -19,20 +19,39 @@ import logging
 import signal
 import threading
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 from dtxd.config import Config
+from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.offline.dataset import DatasetWriter
 from dtxd.offline.frames import DeferredCamera
-from dtxd.runtime.controllers import Babbling
+from dtxd.runtime.controllers import Babbling, Explore, dtxnet
 from dtxd.runtime.devices import Supervisor, open_devices, wait_for_sensors
-from dtxd.runtime.loop import ControlTask, LockstepClock, Staleness, TickRecord, WallClock
+from dtxd.runtime.loop import Controller, ControlTask, LockstepClock, Staleness, TickRecord, WallClock
 from dtxd.runtime.recorder import Recorder
 from dtxd.runtime.robot import DriverRobot, Observation, WorldRobot
 from dtxd.runtime.safety import Safety, SafetyConfig
+from dtxd.runtime.timeline import Pattern, make_pattern
+from dtxd.runtime.trained import trained_settings
 from dtxd.versions import versions
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ControlRun:
+    """What `dtxd collect --controller` records instead of babbling: a DTXNET checkpoint's control under targets.
+
+    Data along the states a controller visits, for retraining its model (README "Planner presets").
+    """
+
+    model: Path  # the checkpoint; it runs under the config's [planner] with its own trained settings
+    targets: str = "random"  # the target generation: constant or random (seeded by [collect] seed)
+    noise: float = 0.0  # N m, std of Gaussian noise added to each command (exploration)
+
+    def as_dict(self) -> dict:
+        return {"model": str(self.model), "targets": self.targets, "noise": self.noise}
 
 
 def collect(
@@ -43,15 +62,17 @@ def collect(
     progress: Callable[[int, int, dict], None] | None = None,
     lockstep: bool = False,
     rerun: Path | None = None,
+    control: ControlRun | None = None,
 ) -> Path:
-    """Record `steps` of random torque into a new dataset at `out`; returns its path.
+    """Record `steps` of random torque (or of `control`) into a new dataset at `out`; returns its path.
 
     With `rerun`, the run is also written there as an .rrd recording (the panels of `dtxd view`).
     """
-    c = cfg.collect
-    steps = steps or c.steps
+    steps = steps or cfg.collect.steps
     if lockstep and not sim:
         raise ValueError("--lockstep runs the twin's world directly: it needs --sim")
+    cfg, controller, safety, pattern = _policy(cfg, control)
+    c = cfg.collect
     attrs = {
         "seed": c.seed,
         "sim": sim,
@@ -60,6 +81,7 @@ def collect(
         "config": json_safe(dataclasses.asdict(cfg)),
         "calibration": cfg.sound.calibration().as_dict() if cfg.sound.calibration() else None,
         "raw_every": c.raw_every,
+        "controller": control.as_dict() | {"name": controller.name} if control else {"name": controller.name},
         "versions": versions(),
     }
     with StopSignals() as stop, _robot(cfg, sim, lockstep) as (robot, background, clock, restarts):
@@ -67,13 +89,12 @@ def collect(
         recorder = _camera(robot, _recorder(Recorder(writer, c.raw_every), rerun, out, cfg, lockstep), cfg)
         task = ControlTask(
             robot,
-            Babbling(cfg.babble, c.seed, cfg.control.T_control, name="babbling"),
-            # The paper's babbling turns back past the soft limits itself; the velocity brake would
-            # replace most of its commands (64 % of steps in a 60 s run), so collection goes without it.
-            Safety(dataclasses.replace(SafetyConfig.of(cfg), brake=False)),
+            controller,
+            safety,
             clock,
             c.rate,
             cfg.control.T_control,
+            pattern=pattern,
             staleness=Staleness(cfg.daemon.stale_joints, cfg.daemon.stale_frame, cfg.daemon.stale_audio),
             listeners=[recorder],
         )
@@ -95,6 +116,30 @@ def collect(
                 recorder.close()
             log.info("dataset %s closed with %d steps", out, writer.n_steps)
     return out
+
+
+def _policy(cfg: Config, control: ControlRun | None) -> tuple[Config, Controller, Safety, Pattern]:
+    """The config the run records with, its controller, its safety layer and its targets."""
+    c = cfg.collect
+    if control is None:
+        babbling = Babbling(cfg.babble, c.seed, cfg.control.T_control, name="babbling")
+        # The paper's babbling turns back past the soft limits itself; the velocity brake would
+        # replace most of its commands (64 % of steps in a 60 s run), so collection goes without it.
+        return cfg, babbling, Safety(dataclasses.replace(SafetyConfig.of(cfg), brake=False)), Pattern()
+    checkpoint = Checkpoint(control.model)
+    trained = trained_settings(cfg, checkpoint)  # o and the images as the model was trained with them
+    cal = trained.calibration
+    cfg = dataclasses.replace(
+        cfg,
+        image=trained.image,
+        sound=dataclasses.replace(cfg.sound, v_thre=cal.v_thre, v_ref=cal.v_ref),
+        collect=dataclasses.replace(c, rate=trained.rate),
+    )
+    safety = SafetyConfig.of(cfg)
+    controller = dtxnet(checkpoint, cfg.control, cfg.planner, safety)
+    if control.noise:
+        controller = Explore(controller, control.noise, c.seed, (cfg.control.u_min, cfg.control.u_max))
+    return cfg, controller, Safety(safety), make_pattern(control.targets, trained.rate, c.seed)
 
 
 @contextlib.contextmanager

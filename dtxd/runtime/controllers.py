@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from dtxd.dtxnet.checkpoint import Checkpoint
@@ -88,6 +90,26 @@ class Ready:
         kp, kd = self._gains
         u = np.clip(kp * (self._pose - obs.angle) - kd * obs.velocity, *self._u_limit)
         return _hold(u, len(horizon))
+
+
+class Explore:
+    """Another controller's command plus Gaussian noise: control-run data that also covers the states around its own."""
+
+    def __init__(self, inner, sigma: float, seed: int, u_limit: tuple[float, float]) -> None:
+        if not sigma >= 0:
+            raise ValueError(f"exploration noise must be >= 0 N m, got {sigma}")
+        self.inner, self.sigma, self._limit = inner, sigma, u_limit
+        self.name = f"{inner.name} + noise {sigma:g} N m"
+        self.needs_image = inner.needs_image
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, obs: Observation, horizon: np.ndarray, applied: np.ndarray) -> ControlStep:
+        plan = self.inner.step(obs, horizon, applied)
+        u = plan.u_send + self.sigma * self._rng.standard_normal(plan.u_send.shape)
+        return dataclasses.replace(plan, u_send=np.clip(u, *self._limit))
 
 
 def dtxnet(
