@@ -50,9 +50,10 @@ def _one(model: str | None, n: int) -> dict:
 
 
 def run(quick: bool = False) -> dict:
-    """The default controller and each shipped type drive the twin (pattern off); `dtxd target --volume 1 --in 1` every 2 s.
+    """The default controller and each shipped type drive the twin (pattern off), asked to hit every 2 s.
 
-    All run under the config's planner (`ready` by default); the default is `[daemon] model`.
+    Each hit is `dtxd target --volume 1 --in 1`. All run under the config's planner (`ready` by
+    default); the default is `[daemon] model`.
     """
     types = QUICK_TYPES if quick else ("default", *TYPES)
     n = QUICK_TARGETS if quick else TARGETS
