@@ -9,6 +9,7 @@ without an answer, which a loaded machine stretches by milliseconds, the held GI
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import json
 import subprocess
@@ -38,13 +39,13 @@ print(json.dumps({"start": start, "end": time.monotonic(), "pings": pings}), flu
 
 
 def _hold_the_gil(seconds: float) -> None:
-    """Keep this interpreter's GIL for at least `seconds` s: one C call that never lets it go."""
-    rate = []  # the fastest of a few short runs: a loaded machine only makes the long one longer
-    for _ in range(5):
-        t = time.perf_counter()
-        sum(range(200_000))
-        rate.append(200_000 / max(time.perf_counter() - t, 1e-9))
-    sum(range(int(max(rate) * seconds)))
+    """Keep this interpreter's GIL for `seconds` s: one C call that never lets it go.
+
+    A ctypes.PyDLL call keeps the GIL, so libc's usleep blocks every thread of this process for
+    exactly that long, whatever the machine's load (a calibrated busy loop ran 0.93 s of 1.5 s
+    on a loaded CI machine).
+    """
+    ctypes.PyDLL(None).usleep(int(seconds * 1e6))
 
 
 @pytest.mark.parametrize("serve", ["process", "thread"])
