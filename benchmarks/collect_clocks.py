@@ -39,6 +39,7 @@ def _describe(run: Run, calibration: SoundCalibration, rate: float) -> dict:
     onsets = int(np.sum(hit[1:] & ~hit[:-1]) + hit[0])
     minutes = run.n_steps / rate / 60.0
     dt = np.diff(a["time"])
+    first = np.flatnonzero(hit & ~np.concatenate([[False], hit[:-1]]))  # the onset ticks
     return {
         "steps": run.n_steps,
         "hits_per_min": onsets / minutes,
@@ -49,6 +50,9 @@ def _describe(run: Run, calibration: SoundCalibration, rate: float) -> dict:
         "speed_std": a["velocity"].std(axis=0).tolist(),
         "mask_area_mean": float(a["image"].mean() * a["image"].shape[1] * a["image"].shape[2]),
         "gaps": int(np.sum(dt > 1.5 / rate)),
+        # where the arm is when o rises: a later-heard drum rises after the arm has slowed
+        "shoulder_speed_at_onset_rad_s": float(np.abs(a["velocity"][first, 0]).mean()),
+        "shoulder_angle_at_onset_rad": float(a["angle"][first, 0].mean()),
     }
 
 
@@ -97,5 +101,6 @@ def run(quick: bool = False) -> dict:
         "collect_wall_s": walls,
         "runs": {name: _describe(r, calibration, rate) for name, r in runs.items()},
         "val_L_o": scores,  # type -> trained on -> scored on
+        "lockstep_delay_s": cfg.sound.lockstep_delay,
         "note": "val L_o of each model on the validation windows (the last 20 %) of each run",
     }
