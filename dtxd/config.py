@@ -67,6 +67,7 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "control.u_min": _TQ,
     "control.u_max": _TQ,
     "control.alpha": (1.0, 1e3, ""),
+    "control.quiet": (0.0, 1e3, ""),
     "planner.ready_kp": (0.0, 10.0, "N m/rad"),
     "planner.ready_kd": (0.0, 1.0, "N m s/rad"),
     "planner.ready_pose": (-math.pi, math.pi, "rad"),

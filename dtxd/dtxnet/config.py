@@ -40,6 +40,10 @@ class ControlConfig:
     u_min: float = -0.3  # N m, every motor
     u_max: float = 0.3  # N m
     alpha: float = ALPHA
+    # Beyond the paper (1 there): the weight of o^2 where no target is asked. The paper's loss
+    # charges a strike one tick off its target o^2, a missed one alpha o_target^2, so its
+    # optimiser strikes whenever a target is near, on the tick or not (README "Planner presets").
+    quiet: float = 1.0
 
     def __post_init__(self) -> None:
         if self.T_control < 2:

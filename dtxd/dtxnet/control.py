@@ -86,7 +86,7 @@ class DTXNetController:
 
     def _losses(self, h0: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         o = self.model.rollout(h0.expand(len(u), -1), u).o[..., 0]  # (batch, T)
-        return task_loss(target, o, self.config.alpha, dim=1), o
+        return task_loss(target, o, self.config.alpha, dim=1, quiet=self.config.quiet), o
 
     def step(self, joints: np.ndarray | None, image: np.ndarray | None, target: np.ndarray) -> ControlStep:
         """One period: the measured robot state, the target o(1..T_control) -> the command to send."""

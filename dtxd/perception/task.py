@@ -50,15 +50,16 @@ def hit_volume(o: np.ndarray, onset: int) -> float:
     return float(np.max(o[onset : onset + 2]))
 
 
-def task_loss(o_target: Array, o: Array, alpha: float = ALPHA, dim: int | None = None) -> Array:
+def task_loss(o_target: Array, o: Array, alpha: float = ALPHA, dim: int | None = None, quiet: float = 1.0) -> Array:
     """L_o (eq. loss): alpha (o_target - o)^2 where o_target > 0, else (o_target - o)^2, averaged.
 
     Numpy arrays (metrics, oracle) or torch tensors (training, the control optimiser). `dim`
-    keeps the other dimensions: one loss per candidate sequence at control time.
+    keeps the other dimensions: one loss per candidate sequence at control time. `quiet`
+    weighs the steps without a target (1 in the paper; ControlConfig.quiet).
     """
     asked = o_target > 0
-    # where(asked, alpha, 1) spelt with operators that numpy and torch share, exactly as where.
-    weight = alpha * asked + ~asked
+    # where(asked, alpha, quiet) spelt with operators that numpy and torch share, exactly as where.
+    weight = alpha * asked + quiet * ~asked
     squared = weight * (o_target - o) ** 2
     return squared.mean() if dim is None else squared.mean(dim)
 
