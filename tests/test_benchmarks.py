@@ -40,3 +40,26 @@ def test_collect_wall_times_a_lockstep_collection_that_writes_every_step() -> No
     assert r["steps"] == r["steps_written"] == 450
     assert r["wall_s"] > 0 and r["times_real_time"] == pytest.approx(30.0 / r["wall_s"])
     assert r["camera_workers"] == 2 and r["camera_in_the_loop_wall_s"] > 0
+
+
+def test_the_soak_names_each_overrun_tick_and_the_gc_passes_within_it() -> None:
+    import gc
+    import types
+
+    from benchmarks.daemon_soak import _GcPauses, _overrun_ticks
+
+    pauses = _GcPauses()
+    gc.callbacks.append(pauses)
+    try:
+        gc.collect()
+    finally:
+        gc.callbacks.remove(pauses)
+    assert pauses.spans and pauses.spans[-1][2] == 2  # a full pass, timed
+    # Ticks 0-4 ending 0.1 s apart; the loop counts tick 1's and tick 3's overruns in the next record.
+    records = [types.SimpleNamespace(tick=k, overruns=n, compute_ms=10.0 * k) for k, n in enumerate([0, 0, 1, 1, 3])]
+    ended = [0.1, 0.2, 0.3, 0.4, 0.5]
+    pauses.spans = [(0.15, 0.18, 2), (0.32, 0.33, 0)]  # the first within tick 1, the second within tick 3
+    assert _overrun_ticks(records, ended, pauses) == [
+        {"tick": 1, "compute_ms": 10.0, "gc_ms": [30.0]},
+        {"tick": 3, "compute_ms": 30.0, "gc_ms": [10.0]},
+    ]

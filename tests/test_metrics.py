@@ -19,6 +19,16 @@ def test_task_loss_weights_target_steps_by_alpha() -> None:
     assert task_loss(target, measured) == pytest.approx((0.25 + 2.5) / 4)
 
 
+def test_task_loss_weights_steps_without_a_target_by_quiet() -> None:
+    target = np.array([0, 1.0, 0, 0])
+    measured = np.array([0.5, 0.5, 0, 0.2])
+    # 3 (0 - 0.5)^2 + 10 (1 - 0.5)^2 + 3 (0 - 0.2)^2 over 4 steps; quiet = 1 is the paper's loss
+    assert task_loss(target, measured, quiet=3.0) == pytest.approx((0.75 + 2.5 + 0.12) / 4)
+    assert task_loss(target, measured, quiet=1.0) == task_loss(target, measured)
+    t = task_loss(torch.as_tensor(target), torch.as_tensor(measured), quiet=3.0)
+    assert t.item() == pytest.approx((0.75 + 2.5 + 0.12) / 4)
+
+
 @pytest.mark.parametrize("alpha", [10.0, 3.7])
 def test_task_loss_on_tensors_is_the_loss_on_arrays_and_where_alpha_else_1(alpha: float) -> None:
     rng = np.random.default_rng(0)
