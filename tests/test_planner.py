@@ -35,6 +35,22 @@ def test_the_presets_build_the_paper_optimiser_or_wrap_it(small_model: Path) -> 
     assert ready.needs_image == paper.needs_image  # a 3+ needs its camera frame either way
 
 
+def test_quiet_weighs_the_ready_planners_untargeted_steps_and_the_paper_keeps_its_loss(small_model: Path) -> None:
+    ck = Checkpoint(small_model)
+    paper = dtxnet(ck, ControlConfig(), PlannerConfig(preset="paper", quiet=5.0), SafetyConfig())
+    ready = dtxnet(ck, ControlConfig(), PlannerConfig(quiet=5.0), SafetyConfig())
+    assert paper.optimiser.quiet == 1.0 and ready.inner.optimiser.quiet == 5.0
+    import torch
+
+    h0 = ready.inner.optimiser._h0(np.array([0.2, -0.3, 1.0, -1.0, 0.0, 0.0]), np.zeros((3, 64, 64)))
+    u, target = torch.full((1, 8, 2), 0.3), torch.tensor([0, 0, 0, 1.0, 0, 0, 0, 0])
+    (l5,), (o,) = ready.inner.optimiser._losses(h0, u, target)
+    (l1,), _ = paper.optimiser._losses(h0, u, target)
+    off = (target == 0).float()
+    assert float((off * o**2).mean()) > 1e-6  # the model predicts some sound off the target tick
+    assert float(l5 - l1) == pytest.approx(4.0 * float((off * o**2).mean()), rel=1e-4, abs=1e-7)
+
+
 def test_between_targets_the_ready_posture_holds_the_arm_at_the_middle_of_the_soft_limits(
     world, small_model: Path
 ) -> None:
@@ -60,6 +76,7 @@ def test_a_bad_planner_config_is_refused_naming_the_key(tmp_path: Path) -> None:
         ('[planner]\npreset = "fast"\n', "preset must be one of paper, ready"),
         ("[planner]\nready_pose = [0.0]\n", "planner.ready_pose needs one angle per servo"),
         ("[planner]\nready_kp = -1.0\n", "ready_kp"),
+        ("[planner]\nquiet = -1.0\n", "quiet"),
     ]:
         path = tmp_path / "bad.toml"
         path.write_text(text)

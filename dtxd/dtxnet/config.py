@@ -40,10 +40,6 @@ class ControlConfig:
     u_min: float = -0.3  # N m, every motor
     u_max: float = 0.3  # N m
     alpha: float = ALPHA
-    # Beyond the paper (1 there): the weight of o^2 where no target is asked. The paper's loss
-    # charges a strike one tick off its target o^2, a missed one alpha o_target^2, so its
-    # optimiser strikes whenever a target is near, on the tick or not (README "Planner presets").
-    quiet: float = 1.0
 
     def __post_init__(self) -> None:
         if self.T_control < 2:
@@ -70,6 +66,10 @@ class PlannerConfig:
     ready_kp: float = 0.3  # N m per rad from the ready pose
     ready_kd: float = 0.03  # N m per rad/s
     ready_pose: tuple[float, ...] = ()  # rad per motor; empty: the middle of the soft limits
+    # `ready` only: the weight of L_control where no target is asked (the paper's loss: 1). That
+    # loss charges a strike a tick off its target o^2 and a missed one alpha o_target^2, so it
+    # strikes whenever a target is near, on the tick or not.
+    quiet: float = 1.0
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:

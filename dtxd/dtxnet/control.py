@@ -56,8 +56,10 @@ def _require_finite(what: str, x: np.ndarray | torch.Tensor) -> None:
 class DTXNetController:
     """Optimises the command sequence of one DTXNET, period after period."""
 
-    def __init__(self, checkpoint: Checkpoint, config: ControlConfig | None = None) -> None:
+    def __init__(self, checkpoint: Checkpoint, config: ControlConfig | None = None, quiet: float = 1.0) -> None:
+        """`quiet` weighs L_control where no target is asked (1: the paper's loss; PlannerConfig.quiet)."""
         self.checkpoint = checkpoint
+        self.quiet = quiet
         self.model = checkpoint.model
         self.config = config or ControlConfig()
         c = self.config
@@ -86,7 +88,7 @@ class DTXNetController:
 
     def _losses(self, h0: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         o = self.model.rollout(h0.expand(len(u), -1), u).o[..., 0]  # (batch, T)
-        return task_loss(target, o, self.config.alpha, dim=1, quiet=self.config.quiet), o
+        return task_loss(target, o, self.config.alpha, dim=1, quiet=self.quiet), o
 
     def step(self, joints: np.ndarray | None, image: np.ndarray | None, target: np.ndarray) -> ControlStep:
         """One period: the measured robot state, the target o(1..T_control) -> the command to send."""

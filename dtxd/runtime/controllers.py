@@ -116,5 +116,6 @@ def dtxnet(
     checkpoint: Checkpoint, control: ControlConfig, planner: PlannerConfig, safety: SafetyConfig
 ) -> DTXNet | Ready:
     """The DTXNET controller of a checkpoint under the planner's preset."""
-    paper = DTXNet(DTXNetController(checkpoint, control))
-    return paper if planner.preset == "paper" else Ready(paper, planner, safety)
+    if planner.preset == "paper":
+        return DTXNet(DTXNetController(checkpoint, control))
+    return Ready(DTXNet(DTXNetController(checkpoint, control, planner.quiet)), planner, safety)
