@@ -69,7 +69,7 @@ class PlannerConfig:
     # `ready` only: the weight of L_control where no target is asked (the paper's loss: 1). That
     # loss charges a strike a tick off its target o^2 and a missed one alpha o_target^2, so it
     # strikes whenever a target is near, on the tick or not.
-    quiet: float = 1.0
+    quiet: float = 2.0  # README "Planner presets": 2 of 1-10, lockstep eval
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:

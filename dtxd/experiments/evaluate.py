@@ -71,7 +71,7 @@ def _setup(cfg: Config, name: str) -> Config:
     """The config of a run: the six types run the paper's planner, `default` the config's [planner]."""
     if name == "default":
         return cfg
-    return dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, preset="paper"))
+    return dataclasses.replace(cfg, planner=dataclasses.replace(cfg.planner, preset="paper", quiet=1.0))
 
 
 def _baseline(name: str, cfg: Config, seed: int) -> Controller | None:
