@@ -25,7 +25,7 @@ from dtxd.dtxnet.model import DTXNet, DTXNetConfig
 from dtxd.dtxnet.train import evaluate, train
 from dtxd.offline.collect import collect
 from dtxd.offline.dataset import Run, open_run
-from dtxd.perception.task import SoundCalibration
+from dtxd.perception.task import SoundCalibration, onsets
 
 RUNS = (("real_time", False, 0), ("lockstep", True, 0), ("lockstep_next_seed", True, 1))  # name, lockstep, seed +
 TYPES = ("1-",)  # an image type trains 6-10x slower: 3+ took 50 min under load
@@ -35,14 +35,12 @@ def _describe(run: Run, calibration: SoundCalibration, rate: float) -> dict:
     """What the babbling did: hits, loudness, the arm's range and speed, steps lost."""
     a = run.arrays
     o = calibration.task_state(a["v"])
-    hit = o > 0
-    onsets = int(np.sum(hit[1:] & ~hit[:-1]) + hit[0])
+    first = onsets(o)  # the ticks where o rises from 0
     minutes = run.n_steps / rate / 60.0
     dt = np.diff(a["time"])
-    first = np.flatnonzero(hit & ~np.concatenate([[False], hit[:-1]]))  # the onset ticks
     return {
         "steps": run.n_steps,
-        "hits_per_min": onsets / minutes,
+        "hits_per_min": len(first) / minutes,
         "o_mean": float(o.mean()),
         "o_p99": float(np.percentile(o, 99)),
         "angle_mean": a["angle"].mean(axis=0).tolist(),

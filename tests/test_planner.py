@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from dtxd.config import Config, ConfigError, load
 from dtxd.dtxnet.checkpoint import Checkpoint
@@ -40,8 +41,6 @@ def test_quiet_weighs_the_ready_planners_untargeted_steps_and_the_paper_keeps_it
     paper = dtxnet(ck, ControlConfig(), PlannerConfig(preset="paper", quiet=5.0), SafetyConfig())
     ready = dtxnet(ck, ControlConfig(), PlannerConfig(quiet=5.0), SafetyConfig())
     assert paper.optimiser.quiet == 1.0 and ready.inner.optimiser.quiet == 5.0
-    import torch
-
     h0 = ready.inner.optimiser._h0(np.array([0.2, -0.3, 1.0, -1.0, 0.0, 0.0]), np.zeros((3, 64, 64)))
     u, target = torch.full((1, 8, 2), 0.3), torch.tensor([0, 0, 0, 1.0, 0, 0, 0, 0])
     (l5,), (o,) = ready.inner.optimiser._losses(h0, u, target)

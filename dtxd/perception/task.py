@@ -55,7 +55,7 @@ def task_loss(o_target: Array, o: Array, alpha: float = ALPHA, dim: int | None =
 
     Numpy arrays (metrics, oracle) or torch tensors (training, the control optimiser). `dim`
     keeps the other dimensions: one loss per candidate sequence at control time. `quiet`
-    weighs the steps without a target (1 in the paper; ControlConfig.quiet).
+    weighs the steps without a target (1 in the paper; PlannerConfig.quiet).
     """
     asked = o_target > 0
     # where(asked, alpha, quiet) spelt with operators that numpy and torch share, exactly as where.
