@@ -1,4 +1,9 @@
-"""Training DTXNET on a small twin run (the one `dtxd collect --sim` left when it was killed)."""
+"""Training DTXNET on a small twin run: 900 steps of lockstep babbling, the same on every machine.
+
+The real-time run that `dtxd collect --sim` left when it was killed differs from run to run with
+the machine's load; a model trained on it beat silence by 10 % on most runs, not all (CI once saw
+0.706 against 0.716).
+"""
 
 from __future__ import annotations
 
@@ -10,13 +15,14 @@ import pytest
 import torch
 
 from dtxd.cli import main
-from dtxd.config import load
+from dtxd.config import Config, load
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.dtxnet.control import ControlConfig, DTXNetController
 from dtxd.dtxnet.data import _clean_starts, split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, evaluate, train
+from dtxd.offline.collect import collect
 from dtxd.offline.dataset import open_run
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate, task_loss
@@ -26,8 +32,13 @@ CFG = TrainConfig(epochs=12, batch_size=32, seed=0, train_fraction=0.6)
 
 
 @pytest.fixture(scope="module")
-def windows(killed_run):
-    run = open_run(killed_run[0])
+def lockstep_run(tmp_path_factory) -> Path:
+    return collect(Config(), tmp_path_factory.mktemp("lockstep") / "babble.zarr", sim=True, steps=900, lockstep=True)
+
+
+@pytest.fixture(scope="module")
+def windows(lockstep_run):
+    run = open_run(lockstep_run)
     cal = calibrate(run.arrays["v"])
     return split_windows([run], CFG.T_train, cal, CFG.train_fraction), cal, run
 
