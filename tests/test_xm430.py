@@ -171,6 +171,11 @@ def test_the_watchdog_stops_a_servo_whose_master_fell_silent(bus, physics) -> No
         assert np.all(bus.torques(np.zeros(2), 0.001) > 0.1)
         time.sleep(0.3)
         assert bus.servo(1).get("bus_watchdog") == 0xFF
+        # The twin's servos drop their torque on their own next update after the expiry; a loaded
+        # machine (a CI run) has seen that land after the 0.3 s, so allow it up to a second more.
+        deadline = time.monotonic() + 1.0
+        while np.any(bus.torques(np.zeros(2), 0.001) != 0.0) and time.monotonic() < deadline:
+            time.sleep(0.01)
         np.testing.assert_allclose(bus.torques(np.zeros(2), 0.001), 0.0)
         with pytest.raises(WatchdogExpired, match=r"servos \[1, 2\] .*100 ms"):
             driver.read()  # the expiry is seen in the cycle's own read
