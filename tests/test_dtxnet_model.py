@@ -82,3 +82,21 @@ def test_rollout_without_f_robot_gives_the_full_forwards_o(kind: str) -> None:
 def test_an_unknown_type_is_refused() -> None:
     with pytest.raises(ValueError, match="1-, 2-, 3-, 1\\+, 2\\+, 3\\+"):
         DTXNetConfig(type="4+")
+
+
+def test_the_fused_unroll_is_f_update_applied_step_by_step() -> None:
+    """eq. update, h(i+1) = f_update([h(i); u(i)]) from c(0) = 0, one LSTMCell call per step."""
+    model = DTXNet(DTXNetConfig(type="1-"))
+    joints, image, u = _inputs()
+    u.requires_grad_(True)
+    h = model.init_state(joints, image)
+    c, steps = torch.zeros_like(h), []
+    for i in range(u.shape[1]):
+        h, c = model.f_update(model.u_embed(u[:, i]), (h, c))
+        steps.append(model.f_task(h))
+    by_step = torch.stack(steps, dim=1)
+    fused = model.rollout(model.init_state(joints, image), u).o
+    torch.testing.assert_close(fused, by_step)
+    (g_step,) = torch.autograd.grad(by_step.sum(), u)
+    (g_fused,) = torch.autograd.grad(fused.sum(), u)
+    torch.testing.assert_close(g_fused, g_step)  # BPTT (eq. opt) sees the same network
