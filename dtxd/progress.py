@@ -1,4 +1,7 @@
-"""Progress bars (tqdm) for collect, train and eval: drawn on a terminal, silent when stderr is not one."""
+"""Progress bars (tqdm) for collect, train and eval: drawn on a terminal, silent when stderr is not one.
+
+Off a terminal, train and eval print a line per epoch or run instead (`bar.write`).
+"""
 
 from __future__ import annotations
 

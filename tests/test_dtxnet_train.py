@@ -160,7 +160,12 @@ def test_dtxd_calibrate_and_train_from_the_command_line(tmp_path: Path, killed_r
     )
     assert (out / "dtxnet-1-.pt").is_file() and (out / "losses.png").stat().st_size > 10_000
     assert "| 1- |" in (out / "report.md").read_text()
-    assert "lowest validation L_o" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "lowest validation L_o" in printed.out
+    # off a terminal (pytest's capture is not one) each epoch is a line of the log
+    epochs = [line for line in printed.err.splitlines() if line.startswith("train 1- epoch ")]
+    assert [line.split(" (")[0] for line in epochs] == ["train 1- epoch 1/2", "train 1- epoch 2/2"]
+    assert all("val L_o" in line for line in epochs)
 
 
 def test_train_without_calibration_says_what_to_do(tmp_path: Path, killed_run, capsys) -> None:

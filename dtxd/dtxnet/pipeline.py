@@ -19,13 +19,20 @@ from dtxd.perception.task import SoundCalibration
 from dtxd.versions import versions
 
 
-def _progress(bar):
-    """An epoch callback that moves `bar` on, with the epoch's losses as its postfix."""
+def _progress(bar, kind: str, epochs: int):
+    """An epoch callback that moves `bar` on, with the epoch's losses as its postfix.
+
+    Off a terminal the bar draws nothing, so each epoch is a line of its own: a training into a
+    log file or the journal shows that it is alive and how it goes.
+    """
 
     def show(rec: EpochRecord, result: TrainResult) -> None:
         t, v = rec.train, rec.val
         best = f"best {result.best_val_L_o:.4f} @ {result.best_epoch}"
-        bar.set_postfix_str(f"train L {t.L:.4f} (L_o {t.L_o:.4f})  val L_o {v.L_o:.4f}  {best}", refresh=False)
+        losses = f"train L {t.L:.4f} (L_o {t.L_o:.4f})  val L_o {v.L_o:.4f}  {best}"
+        bar.set_postfix_str(losses, refresh=False)
+        if bar.disable:
+            bar.write(f"train {kind} epoch {rec.epoch}/{epochs} ({rec.seconds:.0f} s): {losses}", file=sys.stderr)
         bar.update()
 
     return show
@@ -56,7 +63,7 @@ def train_types(
     summary, histories = {}, {}
     for kind in types:
         with progress.bars(), progress.bar(cfg.epochs, f"train {kind}", "epoch") as bar:
-            result = train(DTXNetConfig(type=kind), windows, cfg, _progress(bar))
+            result = train(DTXNetConfig(type=kind), windows, cfg, _progress(bar, kind, cfg.epochs))
         path = out / f"dtxnet-{kind}.pt"
         digest = checkpoint.save(
             path, result, cfg, windows.normalisation, calibration, image_config, meta, control_rate=rate

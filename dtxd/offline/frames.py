@@ -45,7 +45,9 @@ def _serve(conn: Connection, params, background: np.ndarray, image: ImageConfig)
     that the collection never waits to send one while this worker waits to send a result.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is for the collection, which drains and closes
-    os.environ.setdefault("LP_NUM_THREADS", "1")  # the workers are the parallelism: no render threads to contend
+    # The workers are the parallelism: llvmpipe rasterises in the worker's own thread (0 threads),
+    # the same pixels as with threads of its own, without handing each frame over to one.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     from sim.world import World
 
     requests: queue.SimpleQueue = queue.SimpleQueue()
