@@ -22,6 +22,7 @@ import torch
 
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.config import ControlConfig
+from dtxd.dtxnet.model import IMAGE_SIZE
 from dtxd.perception.task import task_loss
 
 
@@ -67,6 +68,15 @@ class DTXNetController:
         levels = torch.linspace(c.u_min, c.u_max, c.N1 - 1)
         self._constants = levels[:, None, None].expand(c.N1 - 1, c.T_control, motors)
         self._gammas = torch.linspace(0.0, c.gamma_max, c.N2)[:, None, None]
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Plan once on a zero state and forget it: torch's first call is slow (90 ms here), a first-tick overrun."""
+        m = self.model.config
+        joints = self.checkpoint.normalisation.invert(np.zeros(m.joint_dim, np.float32)) if m.uses_joints else None
+        image = np.zeros((3, IMAGE_SIZE, IMAGE_SIZE), np.float32) if m.uses_image else None
+        self.reset()
+        self.step(joints, image, np.zeros(self.config.T_control))
         self.reset()
 
     def reset(self) -> None:
