@@ -19,7 +19,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
@@ -148,7 +147,6 @@ class Daemon:
                 self.view = ViewFeed(self.bridge, self.cfg.view)  # the view's frames, from a thread of its own
                 with self._supervised(dev), self._recording(dev) as recorder, self.view:
                     self.task = self._task(dev, [self.view, *([recorder] if recorder else []), *self.observers])
-                    self._warm_up()
                     gc.collect()  # start-up objects live as long as the process: keep them out of full passes
                     gc.freeze()
                     self._state = ("run", "")
@@ -194,28 +192,6 @@ class Daemon:
         )
         task.on_mode = log_mode
         return task
-
-    def _warm_up(self) -> None:
-        """One plan on a blank observation, so the first real tick does not pay for allocation."""
-        motors, T = self.task.robot.motors, self.cfg.control.T_control
-        zeros = np.zeros(motors)
-        blank = Observation(
-            0.0,
-            zeros,
-            zeros,
-            zeros,
-            0.0,
-            np.zeros((64, 64), np.uint8),
-            np.zeros((2, 64, 64), np.float32),
-            0.0,
-            None,
-            0.0,
-            0.0,
-            0.0,
-            0,
-        )
-        self.controller.step(blank, np.zeros(T), zeros)
-        self.controller.reset()
 
     @contextlib.contextmanager
     def _supervised(self, dev: Devices):
