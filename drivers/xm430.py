@@ -99,6 +99,7 @@ class XM430Driver(Driver):
         self._tick_base = 0.0  # s added to unwrap the 32.768 s Realtime Tick
         self._last_tick: int | None = None
         self.watchdog_expiries = 0  # reads that found the servos stopped by their watchdog
+        self._watchdog_armed = False  # set by the first command after activation
         self.torque_losses = 0  # reads that found an armed servo with Torque Enable 0
 
     @property
@@ -159,7 +160,9 @@ class XM430Driver(Driver):
             bus.write(dxl_id, ADDR_RETURN_DELAY, 1, cfg.return_delay_time)
             bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, 0)  # clears an earlier expiry
             bus.write(dxl_id, ADDR_GOAL_CURRENT, 2, 0)  # a mode change sets it to Current Limit
-            bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, cfg.watchdog)
+        # The watchdog is armed with the first command (`_send`), not here: until then the goal
+        # is zero current, and the time a master takes to start its loop is no silence to stop.
+        self._watchdog_armed = False
         for dxl_id in cfg.ids:
             # Armed before the write: a write whose reply was lost may still have turned it on.
             self._armed.add(dxl_id)
@@ -275,8 +278,16 @@ class XM430Driver(Driver):
             raise ValueError(f"torque must be {len(cfg.ids)} finite numbers, got {torque!r}")
         u = np.clip(u, -cfg.torque_limit, cfg.torque_limit)
         goal = np.round(u / cfg.torque_constant / cfg.current_unit).astype(int)
+        if not self._watchdog_armed:
+            self._cycle_step(self._arm_watchdog)
         self._cycle_step(lambda: self._bus.sync_write_goal_current(goal.tolist()))
         return goal
+
+    def _arm_watchdog(self) -> None:
+        """Set every servo's Bus Watchdog: from now on a master silent for `watchdog` x 20 ms stops the arm."""
+        for dxl_id in self.config.ids:
+            self._bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, self.config.watchdog)
+        self._watchdog_armed = True
 
     def _cycle_step(self, fn: Callable[[], R]) -> R:
         """A cycle transaction; its failure (after the retries) puts the driver in ERROR."""
@@ -296,7 +307,7 @@ class XM430Driver(Driver):
             for dxl_id in self.config.ids:
                 self._bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, 0)
                 self._bus.write(dxl_id, ADDR_GOAL_CURRENT, 2, 0)
-                self._bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, self.config.watchdog)
+            self._arm_watchdog()
 
         self._on_bus(rearm_all)
         self._state = State.ACTIVE

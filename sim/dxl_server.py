@@ -13,6 +13,7 @@ import fcntl
 import logging
 import os
 import select
+import signal
 import struct
 import sys
 import termios
@@ -310,6 +311,9 @@ _READ_REPLIES = (p.READ, *_READS)  # what Status Return Level 1 still answers
 
 def main(argv: list[str]) -> int:
     """Entry point of the server's own process: `python -m sim.dxl_server FD MASTER SLAVE N PARENT PRIORITY`."""
+    # Ctrl-C reaches the whole process group: the parent stops this server once it has turned
+    # the torque off, so the server must not die first and leave that write unanswered.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     fd, master, slave, n, parent = (int(a) for a in argv[:5])
     shared = SharedBus(fd, n)
     shared.priority = raise_priority(argv[5])

@@ -57,18 +57,24 @@ class Notifications:
         self.sock.close()
 
 
+def _start_sim(cfg: Path, notes: Notifications, log: Path, **popen) -> subprocess.Popen:
+    """`dtxd --config CFG --sim` as systemd starts it, its stderr into `log`."""
+    with log.open("w") as err:
+        return subprocess.Popen(
+            [sys.executable, "-m", "dtxd.cli", "--config", str(cfg), "--sim"],
+            env={**os.environ, "NOTIFY_SOCKET": notes.path},
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            **popen,
+        )
+
+
 def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_model: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n')
     notes = Notifications()
     log = tmp_path / "daemon.log"
-    with log.open("w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "dtxd.cli", "--config", str(cfg), "--sim"],
-            env={**os.environ, "NOTIFY_SOCKET": notes.path},
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
+    proc = _start_sim(cfg, notes, log)
     try:
         assert notes.wait_for("READY=1", 90), log.read_text()[-3000:]
         ready_at = next(t for t, m in notes.got if m == "READY=1")
@@ -96,6 +102,30 @@ def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_m
     text = log.read_text()
     assert "torque off on servos [1, 2]" in text
     assert "[sim run]" in text  # the log carries the robot and the mode
+
+
+def test_ctrl_c_on_dtxd_sim_stops_it_cleanly_with_the_torque_off(small_model: Path, tmp_path: Path) -> None:
+    # Ctrl-C in a terminal signals the whole process group, the servo twin's server with it.
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT + 2}"]\n')
+    notes = Notifications()
+    log = tmp_path / "daemon.log"
+    proc = _start_sim(cfg, notes, log, start_new_session=True)
+    try:
+        assert notes.wait_for("READY=1", 90), log.read_text()[-3000:]
+        time.sleep(1.0)
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        notes.close()
+    text = log.read_text()
+    assert "torque off on servos [1, 2]" in text
+    # The start (camera, microphone, model) takes longer than the 500 ms Bus Watchdog: it is armed
+    # by the first command, so nothing expired; and the twin answered until the torque was off.
+    for fault in ("Watchdog expired", "no status packet", "Traceback", "ERROR"):
+        assert fault not in text, text[-3000:]
 
 
 def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_model: Path, tmp_path: Path) -> None:

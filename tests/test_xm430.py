@@ -53,9 +53,18 @@ def test_activation_sets_current_mode_watchdog_and_torque(bus, driver) -> None:
         s = bus.servo(dxl_id)
         assert s.get("operating_mode") == 0
         assert s.get("return_delay_time") == 0
-        assert s.get("bus_watchdog") == 25  # 500 ms
+        assert s.get("bus_watchdog") == 0  # armed by the first command, not before
         assert s.get("goal_current") == 0  # not the Current Limit that the mode change left
         assert s.get("torque_enable") == 1
+
+
+def test_the_first_command_arms_the_watchdog_and_a_slow_start_does_not_expire_it(bus, driver) -> None:
+    time.sleep(0.6)  # longer than the 500 ms watchdog: a daemon waiting for its camera
+    driver.read()  # no WatchdogExpired
+    driver.write((0.0, 0.0))
+    _flush(driver)
+    assert [bus.servo(i).get("bus_watchdog") for i in (1, 2)] == [25, 25]
+    assert driver.state is State.ACTIVE and driver.watchdog_expiries == 0
 
 
 def test_read_converts_the_motor_side_state_to_si(world, physics, driver) -> None:
