@@ -99,7 +99,9 @@ def _parser() -> argparse.ArgumentParser:
     collect.add_argument("--seed", type=int, help="seed of the random walk and the twin (default [collect] seed)")
     collect.add_argument("--out", type=Path, help="dataset path (default: <[collect] out>/babble-<time>.zarr)")
     collect.add_argument(
-        "--controller", type=Path, metavar="MODEL", help="record a DTXNET checkpoint's control instead of babbling"
+        "--controller",
+        metavar="MODEL",
+        help="record a DTXNET checkpoint's control instead of babbling, or the oracle's (`oracle`, with --lockstep)",
     )
     collect.add_argument("--targets", default="random", help="with --controller: constant or random (default random)")
     collect.add_argument(
@@ -287,7 +289,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _collect(args: argparse.Namespace) -> int:
     from dtxd import progress
-    from dtxd.offline.collect import ControlRun, collect
+    from dtxd.offline.collect import ORACLE, ControlRun, collect
     from dtxd.viewing.recording import rrd_path
 
     cfg = _load_config(args)
@@ -298,7 +300,8 @@ def _collect(args: argparse.Namespace) -> int:
     out = args.out or Path(cfg.collect.out) / f"{kind}-{'sim-' if args.sim else ''}{stamp}.zarr"
     control = None
     if args.controller is not None:
-        control = ControlRun(args.controller, args.targets, args.noise)
+        model = ORACLE if args.controller == ORACLE else Path(args.controller)
+        control = ControlRun(model, args.targets, args.noise)
     elif args.noise or args.targets != "random":
         raise ValueError("--targets and --noise choose what a --controller does: give --controller MODEL")
     rerun = rrd_path(args.rerun, out.with_suffix(".rrd"), out.stem) if args.rerun is not None else None

@@ -102,6 +102,20 @@ def test_a_controller_run_records_the_default_model_striking_constant_targets(tm
     assert not np.array_equal(open_run(noisy).arrays["command"], run.arrays["command"])
 
 
+def test_an_oracle_run_records_the_oracle_striking_on_the_lockstep_world(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "oracle.zarr"
+    args = ["--config", "models/sim.toml", "collect", "--sim", "--steps", "45", "--seed", "400"]
+    args += ["--controller", "oracle"]
+    assert main([*args, "--targets", "constant", "--out", str(out)]) == 2  # it plans on the world: lockstep only
+    assert "needs --sim --lockstep" in capsys.readouterr().err and not out.exists()
+    assert main([*args, "--lockstep", "--targets", "constant", "--out", str(out)]) == 0
+    run = open_run(out)
+    assert run.attrs["controller"] == {"model": "oracle", "targets": "constant", "noise": 0.0, "name": "oracle"}
+    o = run.arrays["o"]
+    assert np.sum((o[1:] > 0) & (o[:-1] == 0)) == 1  # the one target of the 3 s, at 2 s
+    assert abs(int(np.argmax(o)) - 30) <= 2
+
+
 def test_exploration_noise_without_a_controller_is_refused(tmp_path: Path, capsys) -> None:
     args = ["collect", "--sim", "--lockstep", "--steps", "5", "--noise", "0.1", "--out", str(tmp_path / "x.zarr")]
     assert main(args) == 2

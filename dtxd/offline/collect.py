@@ -39,16 +39,25 @@ from dtxd.versions import versions
 log = logging.getLogger(__name__)
 
 
+ORACLE = "oracle"  # `--controller oracle`: the eval's oracle, planning on the lockstep world itself
+
+
 @dataclass(frozen=True)
 class ControlRun:
-    """What `dtxd collect --controller` records instead of babbling: a DTXNET checkpoint's control under targets.
+    """What `dtxd collect --controller` records instead of babbling: a DTXNET checkpoint's or the oracle's control.
 
     Data along the states a controller visits, for retraining its model (README "Planner presets").
     """
 
-    model: Path  # the checkpoint; it runs under the config's [planner] with its own trained settings
+    # The checkpoint (it runs under the config's [planner] with its own trained settings), or
+    # ORACLE (lockstep only, with the config's calibration)
+    model: Path | str
     targets: str = "random"  # the target generation: constant or random (seeded by [collect] seed)
     noise: float = 0.0  # N m, std of Gaussian noise added to each command (exploration)
+
+    @property
+    def oracle(self) -> bool:
+        return str(self.model) == ORACLE
 
     def as_dict(self) -> dict:
         return {"model": str(self.model), "targets": self.targets, "noise": self.noise}
@@ -71,20 +80,26 @@ def collect(
     steps = steps or cfg.collect.steps
     if lockstep and not sim:
         raise ValueError("--lockstep runs the twin's world directly: it needs --sim")
-    cfg, controller, safety, pattern = _policy(cfg, control)
+    if control is not None and control.oracle:
+        if not lockstep:
+            raise ValueError("--controller oracle plans on the twin's world itself: it needs --sim --lockstep")
+        if cfg.sound.calibration() is None:
+            raise ValueError("--controller oracle scores its rollouts with [sound] v_thre, v_ref: run dtxd calibrate")
+    cfg, make_controller, safety, pattern = _policy(cfg, control)
     c = cfg.collect
-    attrs = {
-        "seed": c.seed,
-        "sim": sim,
-        "lockstep": lockstep,
-        "control_rate": c.rate,
-        "config": json_safe(dataclasses.asdict(cfg)),
-        "calibration": cfg.sound.calibration().as_dict() if cfg.sound.calibration() else None,
-        "raw_every": c.raw_every,
-        "controller": control.as_dict() | {"name": controller.name} if control else {"name": controller.name},
-        "versions": versions(),
-    }
     with StopSignals() as stop, _robot(cfg, sim, lockstep) as (robot, background, clock, restarts):
+        controller = make_controller(robot)
+        attrs = {
+            "seed": c.seed,
+            "sim": sim,
+            "lockstep": lockstep,
+            "control_rate": c.rate,
+            "config": json_safe(dataclasses.asdict(cfg)),
+            "calibration": cfg.sound.calibration().as_dict() if cfg.sound.calibration() else None,
+            "raw_every": c.raw_every,
+            "controller": control.as_dict() | {"name": controller.name} if control else {"name": controller.name},
+            "versions": versions(),
+        }
         writer = DatasetWriter(out, attrs, background)
         recorder = _camera(robot, _recorder(Recorder(writer, c.raw_every), rerun, out, cfg, lockstep), cfg)
         task = ControlTask(
@@ -118,14 +133,16 @@ def collect(
     return out
 
 
-def _policy(cfg: Config, control: ControlRun | None) -> tuple[Config, Controller, Safety, Pattern]:
-    """The config the run records with, its controller, its safety layer and its targets."""
+def _policy(cfg: Config, control: ControlRun | None) -> tuple[Config, Callable[[object], Controller], Safety, Pattern]:
+    """The config the run records with, its controller (made from the robot), its safety layer and its targets."""
     c = cfg.collect
     if control is None:
         babbling = Babbling(cfg.babble, c.seed, cfg.control.T_control, name="babbling")
         # The paper's babbling turns back past the soft limits itself; the velocity brake would
         # replace most of its commands (64 % of steps in a 60 s run), so collection goes without it.
-        return cfg, babbling, Safety(dataclasses.replace(SafetyConfig.of(cfg), brake=False)), Pattern()
+        return cfg, lambda robot: babbling, Safety(dataclasses.replace(SafetyConfig.of(cfg), brake=False)), Pattern()
+    if control.oracle:
+        return cfg, lambda robot: _explored(_oracle(cfg, robot), control, cfg), *_targets(cfg, control, c.rate)
     checkpoint = Checkpoint(control.model)
     trained = trained_settings(cfg, checkpoint)  # o and the images as the model was trained with them
     cal = trained.calibration
@@ -135,11 +152,27 @@ def _policy(cfg: Config, control: ControlRun | None) -> tuple[Config, Controller
         sound=dataclasses.replace(cfg.sound, v_thre=cal.v_thre, v_ref=cal.v_ref),
         collect=dataclasses.replace(c, rate=trained.rate),
     )
-    safety = SafetyConfig.of(cfg)
-    controller = dtxnet(checkpoint, cfg.control, cfg.planner, safety)
-    if control.noise:
-        controller = Explore(controller, control.noise, c.seed, (cfg.control.u_min, cfg.control.u_max))
-    return cfg, controller, Safety(safety), make_pattern(control.targets, trained.rate, c.seed)
+    controller = _explored(dtxnet(checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg)), control, cfg)
+    return cfg, lambda robot: controller, *_targets(cfg, control, trained.rate)
+
+
+def _targets(cfg: Config, control: ControlRun, rate: float) -> tuple[Safety, Pattern]:
+    """A control run's safety layer (the velocity brake on, as in the daemon) and its targets."""
+    return Safety(SafetyConfig.of(cfg)), make_pattern(control.targets, rate, cfg.collect.seed)
+
+
+def _explored(controller: Controller, control: ControlRun, cfg: Config) -> Controller:
+    """The controller, with the run's exploration noise on each command if it has any."""
+    if not control.noise:
+        return controller
+    return Explore(controller, control.noise, cfg.collect.seed, (cfg.control.u_min, cfg.control.u_max))
+
+
+def _oracle(cfg: Config, robot: WorldRobot) -> Controller:
+    """The eval's oracle (`dtxd.experiments.oracle`) on the lockstep robot's world, with the config's calibration."""
+    from dtxd.experiments.oracle import OracleConfig, OraclePolicy
+
+    return OraclePolicy(robot, cfg, cfg.sound.calibration(), OracleConfig(seed=cfg.collect.seed))
 
 
 @contextlib.contextmanager
