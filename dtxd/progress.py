@@ -1,6 +1,7 @@
 """Progress bars (tqdm) for collect, train and eval: drawn on a terminal, silent when stderr is not one.
 
-Off a terminal, train and eval print a line per epoch or run instead (`bar.write`).
+Off a terminal, train and eval print a line per epoch or run instead (`bar.write`), and collect
+one per tenth of its steps.
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ def ticks(desc: str, every: int = 15) -> Iterator[Callable[[int, int, dict], Non
     def show(done: int, total: int, counters: dict) -> None:
         if not shown:
             shown.append(bar(total, desc, "step"))
+        if not on_terminal() and (done % max(total // 10, 1) == 0 or done == total):
+            counts = ", ".join(f"{k} {v}" for k, v in counters.items())
+            shown[0].write(f"{desc} {done}/{total} steps ({counts})", file=sys.stderr)
         if done % every and done != total:
             return
         b = shown[0]

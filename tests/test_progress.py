@@ -1,4 +1,4 @@
-"""Progress bars: drawn by tqdm on a terminal, nothing at all when stderr is not one."""
+"""Progress bars: drawn by tqdm on a terminal; off one, only the lines written above them."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ class Terminal(io.StringIO):
 
 
 @pytest.mark.parametrize("tty", [True, False])
-def test_the_collect_bar_shows_steps_and_counters_on_a_terminal_only(monkeypatch, tty: bool) -> None:
+def test_collect_draws_a_bar_on_a_terminal_and_a_line_per_tenth_off_one(monkeypatch, tty: bool) -> None:
     err = Terminal() if tty else io.StringIO()
     monkeypatch.setattr(sys, "stderr", err)
     with progress.ticks("collect") as show:
@@ -27,8 +27,11 @@ def test_the_collect_bar_shows_steps_and_counters_on_a_terminal_only(monkeypatch
     text = err.getvalue()
     if tty:
         assert "collect" in text and "30/30" in text and "hits=2" in text
+        assert "steps (" not in text
     else:
-        assert text == ""
+        lines = text.splitlines()
+        assert lines[0] == "collect 3/30 steps (hits 2, overruns 0)" and lines[-1].startswith("collect 30/30 ")
+        assert len(lines) == 10
 
 
 def test_a_line_written_above_a_silent_bar_still_prints(monkeypatch) -> None:
