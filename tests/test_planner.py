@@ -43,8 +43,9 @@ def test_quiet_weighs_the_ready_planners_untargeted_steps_and_the_paper_keeps_it
     assert paper.optimiser.quiet == 1.0 and ready.inner.optimiser.quiet == 5.0
     h0 = ready.inner.optimiser._h0(np.array([0.2, -0.3, 1.0, -1.0, 0.0, 0.0]), np.zeros((3, 64, 64)))
     u, target = torch.full((1, 8, 2), 0.3), torch.tensor([0, 0, 0, 1.0, 0, 0, 0, 0])
-    (l5,), (o,) = ready.inner.optimiser._losses(h0, u, target)
-    (l1,), _ = paper.optimiser._losses(h0, u, target)
+    with torch.no_grad():
+        (l5,), (o,) = ready.inner.optimiser._losses(h0, u, target)
+        (l1,), _ = paper.optimiser._losses(h0, u, target)
     off = (target == 0).float()
     assert float((off * o**2).mean()) > 1e-6  # the model predicts some sound off the target tick
     assert float(l5 - l1) == pytest.approx(4.0 * float((off * o**2).mean()), rel=1e-4, abs=1e-7)
