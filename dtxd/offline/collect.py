@@ -142,7 +142,11 @@ def _policy(cfg: Config, control: ControlRun | None) -> tuple[Config, Callable[[
         # replace most of its commands (64 % of steps in a 60 s run), so collection goes without it.
         return cfg, lambda robot: babbling, Safety(dataclasses.replace(SafetyConfig.of(cfg), brake=False)), Pattern()
     if control.oracle:
-        return cfg, lambda robot: _explored(_oracle(cfg, robot), control, cfg), *_targets(cfg, control, c.rate)
+
+        def oracle(robot: WorldRobot) -> Controller:
+            return _explored(_oracle(cfg, robot), control, cfg)
+
+        return cfg, oracle, *_safety_and_targets(cfg, control, c.rate)
     checkpoint = Checkpoint(control.model)
     trained = trained_settings(cfg, checkpoint)  # o and the images as the model was trained with them
     cal = trained.calibration
@@ -153,10 +157,10 @@ def _policy(cfg: Config, control: ControlRun | None) -> tuple[Config, Callable[[
         collect=dataclasses.replace(c, rate=trained.rate),
     )
     controller = _explored(dtxnet(checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg)), control, cfg)
-    return cfg, lambda robot: controller, *_targets(cfg, control, trained.rate)
+    return cfg, lambda robot: controller, *_safety_and_targets(cfg, control, trained.rate)
 
 
-def _targets(cfg: Config, control: ControlRun, rate: float) -> tuple[Safety, Pattern]:
+def _safety_and_targets(cfg: Config, control: ControlRun, rate: float) -> tuple[Safety, Pattern]:
     """A control run's safety layer (the velocity brake on, as in the daemon) and its targets."""
     return Safety(SafetyConfig.of(cfg)), make_pattern(control.targets, rate, cfg.collect.seed)
 
