@@ -144,15 +144,20 @@ def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_mo
         stderr=subprocess.DEVNULL,
     )
     seen: list[tuple[float, dict]] = []
+
+    def planned(sample: zenoh.Sample) -> None:
+        # Only ticks that plan: until the camera's first frame the loop holds the arm safe, at full rate.
+        doc = json.loads(sample.payload.to_bytes())
+        if doc["mode"] == "run":
+            seen.append((time.monotonic(), doc))
+
     try:
         zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{port}",))
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and len(seen) < 4:
             try:
                 with zenoh.open(session_config(zcfg, client=True)) as s:
-                    sub = s.declare_subscriber(
-                        "dtxd/sim/control", lambda m: seen.append((time.monotonic(), json.loads(m.payload.to_bytes())))
-                    )
+                    sub = s.declare_subscriber("dtxd/sim/control", planned)
                     while time.monotonic() < deadline and len(seen) < 4:
                         time.sleep(0.1)
                     sub.undeclare()
