@@ -9,7 +9,8 @@ import numpy as np
 
 from drivers.base import Sample
 from drivers.d435 import D435Driver
-from dtxd.runtime.babble import BabbleConfig, RandomTorque
+from dtxd.control.babble import RandomTorque
+from dtxd.dtxnet.config import BabbleConfig
 from sim.rs_twin import RealSenseTwin
 from sim.world import World
 

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from dtxd.config import Config, load
+from dtxd.dataset import Run, open_run
 from dtxd.dtxnet.config import TrainConfig
 from dtxd.dtxnet.data import Windows, split_windows
 from dtxd.dtxnet.model import DTXNet, DTXNetConfig
 from dtxd.dtxnet.train import evaluate, train
 from dtxd.offline.collect import collect
-from dtxd.offline.dataset import Run, open_run
 from dtxd.perception.task import SoundCalibration, onsets
 
 RUNS = (("real_time", False, 0), ("lockstep", True, 0), ("lockstep_next_seed", True, 1))  # name, lockstep, seed +

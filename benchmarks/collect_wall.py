@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 
 from dtxd.config import Config
+from dtxd.dataset import open_run
 from dtxd.offline.collect import collect
-from dtxd.offline.dataset import open_run
 
 
 def _collect(steps: int, camera_workers: int) -> tuple[float, int]:

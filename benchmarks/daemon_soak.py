@@ -10,8 +10,8 @@ import time
 import numpy as np
 
 from dtxd.config import Config
+from dtxd.daemon.service import Daemon
 from dtxd.experiments.evaluate import run_daemon_for
-from dtxd.runtime.daemon import Daemon
 
 MINUTES, QUICK_MINUTES = 10.0, 0.25
 

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import zenoh
 
-from dtxd.config import Config, DaemonConfig
-from dtxd.offline.dataset import open_run
-from dtxd.runtime.bridge import ZenohConfig, session_config
-from dtxd.runtime.daemon import Daemon
-from dtxd.runtime.threaded import running_in_thread
+from dtxd.config import Config, DaemonConfig, ZenohConfig
+from dtxd.daemon.service import Daemon
+from dtxd.daemon.threaded import running_in_thread
+from dtxd.dataset import open_run
+from dtxd.transport import session_config
 from sim.dxl_bus import DxlBusTwin
 
 PORT = 27447

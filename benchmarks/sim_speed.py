@@ -6,7 +6,8 @@ import time
 
 import numpy as np
 
-from dtxd.runtime.babble import BabbleConfig, RandomTorque
+from dtxd.control.babble import RandomTorque
+from dtxd.dtxnet.config import BabbleConfig
 from sim.world import World
 
 PERIODS = 1500  # 100 s of simulated babbling

@@ -8,13 +8,12 @@ import time
 import numpy as np
 
 from dtxd.clients.client import request
-from dtxd.config import Config
+from dtxd.config import Config, ZenohConfig
+from dtxd.daemon.service import Daemon
+from dtxd.daemon.threaded import running_in_thread
 from dtxd.dtxnet.model import TYPES
 from dtxd.experiments.evaluate import tick_series
 from dtxd.experiments.metrics import match, onsets
-from dtxd.runtime.bridge import ZenohConfig
-from dtxd.runtime.daemon import Daemon
-from dtxd.runtime.threaded import running_in_thread
 
 TARGETS, QUICK_TARGETS = 20, 3
 QUICK_TYPES = ("default",)

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dtxd.dataset import open_run
 from dtxd.dtxnet.data import split_windows
 from dtxd.dtxnet.model import TYPES, DTXNet, DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, compute_losses
-from dtxd.offline.dataset import open_run
 from dtxd.perception.task import SoundCalibration
 
 RUN = Path("data/babble-sim-seed0.zarr")

@@ -160,7 +160,7 @@ def _expected_errors() -> tuple[type[Exception], ...]:
     Config, dataset and checkpoint errors are ValueErrors. The others come from modules a command
     may never load, so only those already imported are named: `dtxd status` need not load torch.
     """
-    names = {"drivers.base": "DriverError", "dtxd.clients.client": "ClientError", "dtxd.runtime.bridge": "BridgeError"}
+    names = {"drivers.base": "DriverError", "dtxd.clients.client": "ClientError", "dtxd.daemon.bridge": "BridgeError"}
     return (ValueError, *(getattr(sys.modules[m], n) for m, n in names.items() if m in sys.modules))
 
 
@@ -197,9 +197,9 @@ def _run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
-    from dtxd.runtime.daemon import Daemon
-    from dtxd.runtime.logs import tag_with_mode
-    from dtxd.runtime.statusline import Tally, report
+    from dtxd.daemon.logs import tag_with_mode
+    from dtxd.daemon.service import Daemon
+    from dtxd.daemon.statusline import Tally, report
 
     cfg = _load_config(args)
     if getattr(args, "pattern", None):
@@ -264,7 +264,7 @@ def _client(args: argparse.Namespace) -> int:
         client.watch(zcfg, args.robot, seconds=args.seconds)
         return 0
     if args.command == "view":
-        from dtxd.clients.view import view
+        from dtxd.view.viewer import view
 
         view(zcfg, args.robot, args.save, args.seconds, args.web, args.web_port, args.grpc_port)
         return 0
@@ -290,7 +290,7 @@ def _demo(args: argparse.Namespace) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from dtxd import progress
     from dtxd.offline.collect import ORACLE, ControlRun, collect
-    from dtxd.viewing.recording import rrd_path
+    from dtxd.view.recording import rrd_path
 
     cfg = _load_config(args)
     if args.seed is not None:
@@ -318,7 +318,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dtxd.config import store_calibration
-    from dtxd.offline.dataset import open_run
+    from dtxd.dataset import open_run
     from dtxd.perception.task import calibrate
 
     target = args.write or args.config

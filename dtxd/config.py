@@ -21,12 +21,9 @@ import tomlkit
 from drivers.d435_config import D435Config
 from drivers.mic import MicConfig
 from drivers.xm430 import TORQUE_CEILING, XM430Config
-from dtxd.dtxnet.config import ControlConfig, PlannerConfig, TrainConfig
+from dtxd.dtxnet.config import BabbleConfig, ControlConfig, PlannerConfig, TrainConfig
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
-from dtxd.runtime.babble import BabbleConfig
-from dtxd.runtime.bridge_config import ZenohConfig
-from dtxd.runtime.viewfeed import ViewConfig
 
 
 class ConfigError(ValueError):
@@ -141,6 +138,37 @@ class DaemonConfig:
             raise ValueError("staleness bounds must be > 0 s and threads >= 1")
         if self.pattern not in ("auto", "constant", "random", "off"):
             raise ValueError(f"pattern must be auto, constant, random or off, got {self.pattern!r}")
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """The daemon's Zenoh session (and, in client mode, the CLI's)."""
+
+    mode: str = "peer"  # peer: no router needed
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)  # loopback only; a peer's default is every interface
+    connect: tuple[str, ...] = ()  # routers or peers to join
+    multicast_scouting: bool = False  # off: nothing is announced on the network
+    config_file: str = ""  # a Zenoh JSON5 file (TLS, user/password, access control); keys above override it
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"zenoh mode must be peer, client or router, got {self.mode!r}")
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """What the daemon publishes on the `view/...` keys for `dtxd view`, capped for a remote link."""
+
+    rate: float = 15.0  # Hz, at most this many frames a second on each view key; 0: none
+    width: int = 320  # px, width of the camera JPEG (a 640x480 frame is scaled down, aspect kept)
+    quality: int = 70  # JPEG quality, 1..100
+    dtxnet: bool = True  # publish the silhouette and flow too (view/dtxnet)
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.width <= 1920:
+            raise ValueError(f"view.width must be in 16..1920 px, got {self.width}")
+        if not 1 <= self.quality <= 100:
+            raise ValueError(f"view.quality must be in 1..100, got {self.quality}")
 
 
 @dataclass(frozen=True)

@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 import zarr
 
+from dtxd.dataset import open_run
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.data import split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, train
-from dtxd.offline.dataset import open_run
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate
 from sim.world import World

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from dtxd.runtime.babble import BabbleConfig, RandomTorque
+from dtxd.control.babble import RandomTorque
+from dtxd.dtxnet.config import BabbleConfig
 
 
 def test_steps_are_bounded_and_torque_is_clamped() -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from drivers.base import Sample
-from dtxd.runtime.cache import ClockMap, StateCache
+from dtxd.control.cache import ClockMap, StateCache
 
 
 def _arrivals(seconds: float, offset: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

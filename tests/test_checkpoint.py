@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from dtxd.config import Config
+from dtxd.control.trained import trained_settings
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.dtxnet.train import TrainResult
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
-from dtxd.runtime.trained import trained_settings
 
 SHIPPED = Path(__file__).parents[1] / "models" / "dtxnet-3+.pt"
 

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from dtxd.cli import main
-from dtxd.offline.dataset import open_run, raw_frames
-from dtxd.runtime.babble import BabbleConfig
-from dtxd.runtime.controllers import Babbling
-from dtxd.runtime.safety import SafetyConfig
+from dtxd.control.controllers import Babbling
+from dtxd.control.safety import SafetyConfig
+from dtxd.dataset import open_run, raw_frames
+from dtxd.dtxnet.config import BabbleConfig
 
 
 def test_a_killed_collection_leaves_a_readable_run(killed_run) -> None:
@@ -66,7 +66,7 @@ def test_the_babbling_walk_turns_back_past_the_soft_limits() -> None:
 
 
 def _obs(angle: np.ndarray):
-    from dtxd.runtime.robot import Observation
+    from dtxd.control.robot import Observation
 
     z = np.zeros(2)
     return Observation(0.0, angle, z, z, 0.0, None, None, float("-inf"), None, 0.0, 0.0, 0.0, 0)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from dtxd.runtime.commands import CommandError, parse_estop, parse_pattern, parse_target
+from dtxd.wire import CommandError, parse_estop, parse_pattern, parse_target
 
 
 def _p(doc) -> bytes:

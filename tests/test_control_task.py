@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+from dtxd.control.controllers import Babbling, Silent
+from dtxd.control.robot import WorldRobot
+from dtxd.control.safety import Safety
+from dtxd.control.task import ControlTask, LockstepClock
+from dtxd.dtxnet.config import BabbleConfig
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
-from dtxd.runtime.babble import BabbleConfig
-from dtxd.runtime.controllers import Babbling, Silent
-from dtxd.runtime.loop import ControlTask, LockstepClock
-from dtxd.runtime.robot import WorldRobot
-from dtxd.runtime.safety import Safety
 
 
 def test_a_failing_listener_is_counted_and_control_goes_on(world) -> None:

@@ -14,10 +14,10 @@ import zenoh
 
 from dtxd.cli import main
 from dtxd.clients.client import ClientError, request
-from dtxd.config import Config, DaemonConfig
-from dtxd.runtime.bridge import ZenohConfig, session_config
-from dtxd.runtime.daemon import Daemon
-from dtxd.runtime.threaded import running_in_thread
+from dtxd.config import Config, DaemonConfig, ZenohConfig
+from dtxd.daemon.service import Daemon
+from dtxd.daemon.threaded import running_in_thread
+from dtxd.transport import session_config
 
 PORT = 17447 + os.getpid() % 1000
 

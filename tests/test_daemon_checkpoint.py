@@ -13,12 +13,11 @@ import numpy as np
 import pytest
 
 from dtxd.cli import main
-from dtxd.config import Config, DaemonConfig
+from dtxd.config import Config, DaemonConfig, ZenohConfig
+from dtxd.daemon.service import Daemon
+from dtxd.daemon.threaded import running_in_thread
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.perception.image import ImageConfig, silhouette
-from dtxd.runtime.bridge import ZenohConfig
-from dtxd.runtime.daemon import Daemon
-from dtxd.runtime.threaded import running_in_thread
 from tests.test_checkpoint import SHIPPED, variant
 
 PORT = 21447 + os.getpid() % 1000

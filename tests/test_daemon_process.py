@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from dtxd.runtime.bridge import ZenohConfig, session_config
+from dtxd.config import ZenohConfig
+from dtxd.transport import session_config
 
 PORT = 18447 + os.getpid() % 1000
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dtxd.offline.dataset import DatasetError, DatasetWriter, Step, open_run, raw_frames
+from dtxd.dataset import DatasetError, DatasetWriter, Step, open_run, raw_frames
 
 
 def _step(i: int) -> Step:

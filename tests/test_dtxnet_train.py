@@ -16,6 +16,7 @@ import torch
 
 from dtxd.cli import main
 from dtxd.config import Config, load
+from dtxd.dataset import open_run
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.dtxnet.control import ControlConfig, DTXNetController
@@ -23,7 +24,6 @@ from dtxd.dtxnet.data import _clean_starts, split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, evaluate, train
 from dtxd.offline.collect import collect
-from dtxd.offline.dataset import open_run
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate, task_loss
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from dtxd.config import Config
+from dtxd.dataset import open_run, raw_frames
 from dtxd.offline.collect import collect
-from dtxd.offline.dataset import open_run, raw_frames
 from dtxd.offline.frames import AHEAD
 
 

@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from dtxd.config import Config, ConfigError, load
+from dtxd.control.controllers import BPTTControl, Ready, dtxnet
+from dtxd.control.robot import WorldRobot
+from dtxd.control.safety import Safety, SafetyConfig
+from dtxd.control.task import ControlTask, LockstepClock, TickRecord
+from dtxd.control.timeline import make_pattern
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.config import ControlConfig, PlannerConfig
-from dtxd.runtime.controllers import DTXNet, Ready, dtxnet
-from dtxd.runtime.loop import ControlTask, LockstepClock, TickRecord
-from dtxd.runtime.robot import WorldRobot
-from dtxd.runtime.safety import Safety, SafetyConfig
-from dtxd.runtime.timeline import make_pattern
 
 
 def _run(world, checkpoint: Checkpoint, planner: PlannerConfig, pattern: str, ticks: int) -> list[TickRecord]:
@@ -32,7 +32,7 @@ def test_the_presets_build_the_paper_optimiser_or_wrap_it(small_model: Path) -> 
     ck = Checkpoint(small_model)
     paper = dtxnet(ck, ControlConfig(), PlannerConfig(preset="paper"), SafetyConfig())
     ready = dtxnet(ck, ControlConfig(), PlannerConfig(), SafetyConfig())
-    assert isinstance(paper, DTXNet) and isinstance(ready, Ready) and ready.inner.optimiser.checkpoint is ck
+    assert isinstance(paper, BPTTControl) and isinstance(ready, Ready) and ready.inner.optimiser.checkpoint is ck
     assert ready.needs_image == paper.needs_image  # a 3+ needs its camera frame either way
 
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from dtxd.cli import main
-from dtxd.offline.dataset import open_run, raw_frames
-from dtxd.viewing.readback import times
+from dtxd.dataset import open_run, raw_frames
+from dtxd.view.readback import times
 
 MODELS = Path(__file__).parents[1] / "models"  # the shipped 3+ gives the silent arm its calibration
 PANELS = ("/camera", "/dtxnet/silhouette", "/dtxnet/flow", "/joints/angle/shoulder", "/joints/angle/elbow")

@@ -18,11 +18,11 @@ import pytest
 import zenoh
 
 from dtxd.clients.client import request
-from dtxd.config import Config, DaemonConfig
-from dtxd.runtime.bridge import ZenohConfig, session_config
-from dtxd.runtime.daemon import Daemon
-from dtxd.runtime.threaded import running_in_thread
-from dtxd.runtime.timeline import MAX_PENDING
+from dtxd.config import Config, DaemonConfig, ZenohConfig
+from dtxd.control.timeline import MAX_PENDING
+from dtxd.daemon.service import Daemon
+from dtxd.daemon.threaded import running_in_thread
+from dtxd.transport import session_config
 from tests.test_daemon_process import Notifications
 
 PORT = 19447 + os.getpid() % 1000

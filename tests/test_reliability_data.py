@@ -24,13 +24,13 @@ import pytest
 import torch
 
 from dtxd.cli import main
+from dtxd.dataset import DatasetError, DatasetWriter, Step, open_run, raw_frames
 from dtxd.dtxnet import checkpoint, control
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.dtxnet.control import ControlConfig, DTXNetController
 from dtxd.dtxnet.data import Normalisation
 from dtxd.dtxnet.model import DTXNet, DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, TrainResult
-from dtxd.offline.dataset import DatasetError, DatasetWriter, Step, open_run, raw_frames
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
 

@@ -20,10 +20,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-import dtxd.runtime.bridge as bridge_mod
+import dtxd.daemon.bridge as bridge_mod
 from dtxd.clients.client import ClientError, watch
-from dtxd.runtime.bridge import Bridge, ZenohConfig, dumps, session_config
-from dtxd.runtime.commands import parse_estop, parse_pattern, parse_target
+from dtxd.config import ZenohConfig
+from dtxd.daemon.bridge import Bridge
+from dtxd.transport import session_config
+from dtxd.wire import dumps, parse_estop, parse_pattern, parse_target
 from tests.loopback import free_port, wait_for
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
@@ -265,7 +267,7 @@ def test_a_deeply_nested_command_is_refused_by_name(served) -> None:
 
 
 def _lines(caplog, level: int = logging.WARNING) -> list[logging.LogRecord]:
-    return [r for r in caplog.records if r.name == "dtxd.runtime.bridge" and r.levelno >= level]
+    return [r for r in caplog.records if r.name == "dtxd.daemon.bridge" and r.levelno >= level]
 
 
 def _accounted(records: list[logging.LogRecord], first: str, more: str) -> int:
@@ -285,7 +287,7 @@ def test_a_handler_that_fails_on_every_command_logs_one_traceback(loop, caplog) 
         raise ZeroDivisionError("a bug in a handler")
 
     served = Served(loop, {"cmd/target": broken, "cmd/pattern": broken, "cmd/estop": broken})
-    caplog.set_level(logging.INFO, logger="dtxd.runtime.bridge")
+    caplog.set_level(logging.INFO, logger="dtxd.daemon.bridge")
     n = 300
     try:
         with served.client() as s:
@@ -305,7 +307,7 @@ def test_a_handler_that_fails_on_every_command_logs_one_traceback(loop, caplog) 
 
 # -- g: a flood of bad puts -----------------------------------------------------------------------------------
 def test_a_flood_of_bad_puts_is_counted_and_published_but_logged_once_a_second(served, caplog) -> None:
-    caplog.set_level(logging.INFO, logger="dtxd.runtime.bridge")
+    caplog.set_level(logging.INFO, logger="dtxd.daemon.bridge")
     n, errors = 5000, []
     with served.client() as s:
         s.declare_subscriber("dtxd/sim/error", lambda smp: errors.append(smp.payload.to_bytes()))

@@ -9,14 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dtxd.config import Config, DaemonConfig, load
+from dtxd.config import Config, DaemonConfig, ZenohConfig, load
+from dtxd.daemon.service import Daemon
+from dtxd.daemon.statusline import Tally, report
+from dtxd.daemon.threaded import running_in_thread
 from dtxd.experiments.evaluate import calibration_for, run_lockstep, tick_series
 from dtxd.experiments.metrics import match
 from dtxd.perception.task import onsets
-from dtxd.runtime.bridge_config import ZenohConfig
-from dtxd.runtime.daemon import Daemon
-from dtxd.runtime.statusline import Tally, report
-from dtxd.runtime.threaded import running_in_thread
 from tests.loopback import free_port
 
 MODELS = Path(__file__).resolve().parents[1] / "models"

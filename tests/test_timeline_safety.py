@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from drivers.xm430 import TORQUE_CEILING
-from dtxd.runtime.safety import EstopLatch, Safety, SafetyConfig, excursion
-from dtxd.runtime.timeline import (
+from dtxd.control.safety import EstopLatch, Safety, SafetyConfig, excursion
+from dtxd.control.timeline import (
     MAX_PENDING,
     Constant,
     Random,

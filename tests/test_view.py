@@ -1,7 +1,7 @@
 """`dtxd view` against `dtxd --sim` in a process of its own, on loopback; and `dtxd watch` when that daemon is killed.
 
 The daemon runs the shipped default model. `dtxd view --save FILE.rrd --seconds 10` records what
-the viewer would show; the recording is read back with rerun's own API (dtxd.viewing.readback).
+the viewer would show; the recording is read back with rerun's own API (dtxd.view.readback).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from dtxd.viewing.readback import column, rate, times
+from dtxd.view.readback import column, rate, times
 from tests.loopback import free_port, wait_for
 
 ROOT = Path(__file__).parents[1]

@@ -10,10 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from dtxd.runtime.loop import TickRecord
-from dtxd.runtime.robot import Observation
-from dtxd.runtime.viewfeed import CAMERA, DTXNET, ViewConfig, ViewFeed
-from dtxd.viewing.codec import FLOW_STEP, camera_jpeg, dtxnet_doc, read_dtxnet, unpack
+from dtxd.config import ViewConfig
+from dtxd.control.robot import Observation
+from dtxd.control.task import TickRecord
+from dtxd.daemon.viewfeed import CAMERA, DTXNET, ViewFeed
+from dtxd.wire import FLOW_STEP, camera_jpeg, dtxnet_doc, read_dtxnet, unpack
 from tests.loopback import wait_for
 
 RNG = np.random.default_rng(0)

@@ -7,8 +7,9 @@ import itertools
 import numpy as np
 import pytest
 
+from dtxd.control.babble import RandomTorque
+from dtxd.dtxnet.config import BabbleConfig
 from dtxd.perception.sound import band_peak
-from dtxd.runtime.babble import BabbleConfig, RandomTorque
 from sim.world import World
 
 FS = 48_000

@@ -19,8 +19,10 @@ import pytest
 import zenoh
 
 from dtxd.clients.client import watch
-from dtxd.runtime.bridge import Bridge, ZenohConfig, dumps, session_config
-from dtxd.runtime.commands import parse_pattern, parse_target
+from dtxd.config import ZenohConfig
+from dtxd.daemon.bridge import Bridge
+from dtxd.transport import session_config
+from dtxd.wire import dumps, parse_pattern, parse_target
 from tests.loopback import free_port, wait_for
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"

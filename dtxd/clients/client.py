@@ -15,7 +15,9 @@ from collections import deque
 
 import zenoh
 
-from dtxd.runtime.bridge import BridgeError, ZenohConfig, dumps, session_config
+from dtxd.config import ZenohConfig
+from dtxd.transport import BridgeError, session_config
+from dtxd.wire import dumps
 
 TIMEOUT = 3.0  # s to wait for the daemon's reply
 SILENCE = 1.0  # s without a sample (the daemon publishes every tick, in every mode) before asking if it is there

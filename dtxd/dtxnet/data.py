@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dtxd.offline.dataset import Run
+from dtxd.dataset import Run
 from dtxd.perception.task import SoundCalibration
 
 

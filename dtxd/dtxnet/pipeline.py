@@ -9,11 +9,11 @@ from pathlib import Path
 import torch
 
 from dtxd import progress
+from dtxd.dataset import open_run
 from dtxd.dtxnet import checkpoint, report
 from dtxd.dtxnet.data import split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import EpochRecord, TrainConfig, TrainResult, train
-from dtxd.offline.dataset import open_run
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
 from dtxd.versions import versions

@@ -25,22 +25,22 @@ import torch
 
 from dtxd import progress
 from dtxd.config import Config
+from dtxd.control.build import Policy, build_task, dtxnet_policy, world_robot
+from dtxd.control.controllers import Babbling, Silent
+from dtxd.control.robot import Observation, WorldRobot
+from dtxd.control.task import Controller, LockstepClock, TickRecord
+from dtxd.control.timeline import make_pattern
+from dtxd.control.trained import Trained, trained_settings
+from dtxd.daemon.service import Daemon
+from dtxd.daemon.threaded import running_in_thread
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
 from dtxd.dtxnet.model import TYPES
 from dtxd.experiments.eval_report import STRIP_FOR, plots, table
 from dtxd.experiments.metrics import score
 from dtxd.experiments.oracle import OracleConfig, OraclePolicy
 from dtxd.perception.task import SoundCalibration
-from dtxd.runtime.controllers import Babbling, Silent, dtxnet
-from dtxd.runtime.daemon import Daemon
-from dtxd.runtime.loop import Controller, ControlTask, LockstepClock, TickRecord
-from dtxd.runtime.robot import Observation, WorldRobot
-from dtxd.runtime.safety import Safety, SafetyConfig
-from dtxd.runtime.threaded import running_in_thread
-from dtxd.runtime.timeline import make_pattern
-from dtxd.runtime.trained import trained_settings
 from dtxd.versions import versions
-from dtxd.viewing.recording import rrd_path
+from dtxd.view.recording import rrd_path
 
 CONTROLLERS = ("silent", "type0", *TYPES, "default", "oracle")  # default: what `dtxd run` runs
 
@@ -83,6 +83,15 @@ def _baseline(name: str, cfg: Config, seed: int) -> Controller | None:
     return None
 
 
+def _policy(cfg: Config, name: str, seed: int, checkpoint, robot: WorldRobot, trained: Trained, oracle) -> Policy:
+    """A DTXNET's policy, with what it was trained with as in the daemon; else the oracle's or a baseline's."""
+    if checkpoint is not None:
+        return dtxnet_policy(cfg, checkpoint)
+    if name == "oracle":
+        return Policy(OraclePolicy(robot, cfg, trained.calibration, oracle), trained)
+    return Policy(_baseline(name, cfg, seed), trained)
+
+
 def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun=None):
     """The tick records of one run on the world in lockstep; camera frames into `frames` for the strips.
 
@@ -93,22 +102,11 @@ def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle,
     world = World(seed=seed)
     checkpoint = Checkpoint(_model(models, name, cfg)) if _is_dtxnet(name) else None
     trained = trained_settings(cfg, checkpoint)  # a DTXNET runs with what it was trained with, as in the daemon
-    calibration = trained.calibration or calibration
-    robot = WorldRobot(world, trained.image, calibration, cfg.sound.window, audio_delay=cfg.sound.lockstep_delay)
-    if name == "oracle":
-        controller = OraclePolicy(robot, cfg, calibration, oracle)
-    else:
-        controller = _baseline(name, cfg, seed) or dtxnet(checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg))
-    robot.render = controller.needs_image or frames is not None or rerun is not None
-    task = ControlTask(
-        robot,
-        controller,
-        Safety(SafetyConfig.of(cfg)),
-        LockstepClock(),
-        trained.rate,
-        cfg.control.T_control,
-        pattern=make_pattern(targets, trained.rate, seed),
-    )
+    trained = dataclasses.replace(trained, calibration=trained.calibration or calibration)
+    robot = world_robot(cfg, world, trained)
+    policy = _policy(cfg, name, seed, checkpoint, robot, trained, oracle)
+    robot.render = policy.controller.needs_image or frames is not None or rerun is not None
+    task = build_task(cfg, robot, LockstepClock(), policy, pattern=make_pattern(targets, trained.rate, seed))
     records: list[TickRecord] = []
 
     def on_tick(rec: TickRecord, obs: Observation | None) -> None:
@@ -166,7 +164,7 @@ def _recording(path: Path | None, name: str, targets: str, seed: int, cfg: Confi
     """The .rrd recording of one run at `path`; None without a path."""
     if path is None:
         return None
-    from dtxd.viewing.recording import RunRecording
+    from dtxd.view.recording import RunRecording
 
     return RunRecording(path, f"{name} under {targets} targets, seed {seed}", cfg.view, wait=wait)
 

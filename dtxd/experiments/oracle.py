@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from dtxd.config import Config
+from dtxd.control.robot import Observation, WorldRobot
+from dtxd.control.safety import Safety, SafetyConfig
 from dtxd.dtxnet.control import ControlConfig, ControlStep
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration, task_loss
-from dtxd.runtime.robot import Observation, WorldRobot
-from dtxd.runtime.safety import Safety, SafetyConfig
 from sim.world import World
 
 

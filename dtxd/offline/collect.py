@@ -22,18 +22,20 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from dtxd.config import Config
+from dtxd.control.build import Policy, baseline_policy, build_task, driver_robot, dtxnet_policy, safety_for, world_robot
+from dtxd.control.controllers import Babbling, Explore
+from dtxd.control.devices import Supervisor, open_devices, wait_for_sensors
+from dtxd.control.recorder import Recorder
+from dtxd.control.robot import Observation, Robot, WorldRobot
+from dtxd.control.task import Controller, ControlTask, LockstepClock, TickRecord, WallClock
+from dtxd.control.timeline import Pattern, make_pattern
+from dtxd.control.trained import trained_settings
+from dtxd.dataset import DatasetWriter
 from dtxd.dtxnet.checkpoint import Checkpoint
-from dtxd.offline.dataset import DatasetWriter
 from dtxd.offline.frames import DeferredCamera
-from dtxd.runtime.controllers import Babbling, Explore, dtxnet
-from dtxd.runtime.devices import Supervisor, open_devices, wait_for_sensors
-from dtxd.runtime.loop import Controller, ControlTask, LockstepClock, Staleness, TickRecord, WallClock
-from dtxd.runtime.recorder import Recorder
-from dtxd.runtime.robot import DriverRobot, Observation, WorldRobot
-from dtxd.runtime.safety import Safety, SafetyConfig
-from dtxd.runtime.timeline import Pattern, make_pattern
-from dtxd.runtime.trained import trained_settings
 from dtxd.versions import versions
 
 log = logging.getLogger(__name__)
@@ -85,10 +87,11 @@ def collect(
             raise ValueError("--controller oracle plans on the twin's world itself: it needs --sim --lockstep")
         if cfg.sound.calibration() is None:
             raise ValueError("--controller oracle scores its rollouts with [sound] v_thre, v_ref: run dtxd calibrate")
-    cfg, make_controller, safety, pattern = _policy(cfg, control)
-    c = cfg.collect
-    with StopSignals() as stop, _robot(cfg, sim, lockstep) as (robot, background, clock, restarts):
-        controller = make_controller(robot)
+    plan = _plan(cfg, control)
+    cfg, c = plan.cfg, plan.cfg.collect
+    with StopSignals() as stop, _rig(cfg, sim, lockstep) as rig:
+        robot, policy = rig.robot, plan.policy(rig.robot)
+        controller = policy.controller
         attrs = {
             "seed": c.seed,
             "sim": sim,
@@ -100,19 +103,10 @@ def collect(
             "controller": control.as_dict() | {"name": controller.name} if control else {"name": controller.name},
             "versions": versions(),
         }
-        writer = DatasetWriter(out, attrs, background)
+        writer = DatasetWriter(out, attrs, rig.background)
         recorder = _camera(robot, _recorder(Recorder(writer, c.raw_every), rerun, out, cfg, lockstep), cfg)
-        task = ControlTask(
-            robot,
-            controller,
-            safety,
-            clock,
-            c.rate,
-            cfg.control.T_control,
-            pattern=pattern,
-            staleness=Staleness(cfg.daemon.stale_joints, cfg.daemon.stale_frame, cfg.daemon.stale_audio),
-            listeners=[recorder],
-        )
+        safety = safety_for(cfg, policy.trained, brake=plan.brake)
+        task = build_task(cfg, robot, rig.clock, policy, safety=safety, pattern=plan.pattern, listeners=[recorder])
         if progress is not None:
             task.listeners.append(_progress(task, steps, progress))
         try:
@@ -122,7 +116,7 @@ def collect(
                 log.warning(
                     "%s received: collection stopped after %d of %d steps", stop.received, task.counters.ticks, steps
                 )
-            counts = {"overruns": task.counters.overruns, "hits": task.counters.hits, "bus_restarts": restarts()}
+            counts = {"overruns": task.counters.overruns, "hits": task.counters.hits, "bus_restarts": rig.restarts()}
             counts["watchdog_expiries"] = getattr(robot, "watchdog_expiries", 0)
             try:
                 for key, value in counts.items():
@@ -133,36 +127,41 @@ def collect(
     return out
 
 
-def _policy(cfg: Config, control: ControlRun | None) -> tuple[Config, Callable[[object], Controller], Safety, Pattern]:
-    """The config the run records with, its controller (made from the robot), its safety layer and its targets."""
+@dataclass(frozen=True)
+class Plan:
+    """What a collection runs: the config it records with, its policy (made from the robot), safety and targets."""
+
+    cfg: Config
+    policy: Callable[[object], Policy]
+    brake: bool  # the safety layer's velocity brake
+    pattern: Pattern
+
+
+def _plan(cfg: Config, control: ControlRun | None) -> Plan:
+    """Babbling, or a control run: a checkpoint's DTXNET (with its trained settings) or the oracle."""
     c = cfg.collect
     if control is None:
-        babbling = Babbling(cfg.babble, c.seed, cfg.control.T_control, name="babbling")
+        babbling = baseline_policy(cfg, Babbling(cfg.babble, c.seed, cfg.control.T_control, name="babbling"))
         # The paper's babbling turns back past the soft limits itself; the velocity brake would
-        # replace most of its commands (64 % of steps in a 60 s run), so collection goes without it.
-        return cfg, lambda robot: babbling, Safety(dataclasses.replace(SafetyConfig.of(cfg), brake=False)), Pattern()
+        # replace most of its commands, so collection goes without it.
+        return Plan(cfg, lambda robot: babbling, False, Pattern())
     if control.oracle:
 
-        def oracle(robot: WorldRobot) -> Controller:
-            return _explored(_oracle(cfg, robot), control, cfg)
+        def oracle(robot: WorldRobot) -> Policy:
+            return baseline_policy(cfg, _explored(_oracle(cfg, robot), control, cfg))
 
-        return cfg, oracle, *_safety_and_targets(cfg, control, c.rate)
+        return Plan(cfg, oracle, True, make_pattern(control.targets, c.rate, c.seed))
     checkpoint = Checkpoint(control.model)
-    trained = trained_settings(cfg, checkpoint)  # o and the images as the model was trained with them
-    cal = trained.calibration
+    policy = dtxnet_policy(cfg, checkpoint)  # o and the images as the model was trained with them
+    trained = policy.trained
     cfg = dataclasses.replace(
         cfg,
         image=trained.image,
-        sound=dataclasses.replace(cfg.sound, v_thre=cal.v_thre, v_ref=cal.v_ref),
+        sound=dataclasses.replace(cfg.sound, v_thre=trained.calibration.v_thre, v_ref=trained.calibration.v_ref),
         collect=dataclasses.replace(c, rate=trained.rate),
     )
-    controller = _explored(dtxnet(checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg)), control, cfg)
-    return cfg, lambda robot: controller, *_safety_and_targets(cfg, control, trained.rate)
-
-
-def _safety_and_targets(cfg: Config, control: ControlRun, rate: float) -> tuple[Safety, Pattern]:
-    """A control run's safety layer (the velocity brake on, as in the daemon) and its targets."""
-    return Safety(SafetyConfig.of(cfg)), make_pattern(control.targets, rate, cfg.collect.seed)
+    policy = dataclasses.replace(policy, controller=_explored(policy.controller, control, cfg))
+    return Plan(cfg, lambda robot: policy, True, make_pattern(control.targets, trained.rate, c.seed))
 
 
 def _explored(controller: Controller, control: ControlRun, cfg: Config) -> Controller:
@@ -179,27 +178,36 @@ def _oracle(cfg: Config, robot: WorldRobot) -> Controller:
     return OraclePolicy(robot, cfg, cfg.sound.calibration(), OracleConfig(seed=cfg.collect.seed))
 
 
+@dataclass(frozen=True)
+class Rig:
+    """Where a collection runs: the robot, the empty-scene picture, the clock, and the drivers' restart count."""
+
+    robot: Robot
+    background: np.ndarray
+    clock: WallClock | LockstepClock
+    restarts: Callable[[], int]
+
+
 @contextlib.contextmanager
-def _robot(cfg: Config, sim: bool, lockstep: bool) -> Iterator[tuple]:
-    """(robot, background, clock, restart count) for the drivers in real time or the world in lockstep."""
-    calibration, window = cfg.sound.calibration(), cfg.sound.window
+def _rig(cfg: Config, sim: bool, lockstep: bool) -> Iterator[Rig]:
+    """The drivers in real time (hardware or twins, supervised) or the world in lockstep."""
+    trained = trained_settings(cfg, None)
     if lockstep:
         from sim.world import World
 
         world = World(seed=cfg.collect.seed)
         try:
             # With camera workers, _camera renders the frames beside the loop instead of in it.
-            render, delay = cfg.collect.camera_workers == 0, cfg.sound.lockstep_delay
-            robot = WorldRobot(world, cfg.image, calibration, window, render=render, audio_delay=delay)
-            yield robot, robot.background, LockstepClock(), lambda: 0
+            robot = world_robot(cfg, world, trained, render=cfg.collect.camera_workers == 0)
+            yield Rig(robot, robot.background, LockstepClock(), lambda: 0)
         finally:
             world.close()
         return
     with open_devices(cfg, sim, cfg.collect.seed) as dev:
-        wait_for_sensors(dev, window)
+        wait_for_sensors(dev, cfg.sound.window)
         drivers, warn = (dev.bus, dev.camera, dev.mic), lambda name, err: log.warning("%s: %s", name, err)
         with Supervisor(drivers, warn, {dev.bus: dev.bus_lock}) as sup:
-            yield DriverRobot(dev, cfg.image, calibration, window), dev.background, WallClock(), lambda: sup.restarts
+            yield Rig(driver_robot(cfg, dev, trained), dev.background, WallClock(), lambda: sup.restarts)
 
 
 def _recorder(recorder: Recorder, rerun: Path | None, out: Path, cfg: Config, lockstep: bool):
@@ -211,7 +219,7 @@ def _recorder(recorder: Recorder, rerun: Path | None, out: Path, cfg: Config, lo
     """
     if rerun is None:
         return recorder
-    from dtxd.viewing.recording import RunRecording, Tee
+    from dtxd.view.recording import RunRecording, Tee
 
     return Tee(recorder, RunRecording(rerun, out.stem, cfg.view, wait=lockstep))
 

@@ -27,9 +27,9 @@ import numpy as np
 from dtxd.perception.image import ImageConfig, ImagePipeline
 
 if TYPE_CHECKING:  # the workers import this module: without the control task's torch, 2 s each
-    from dtxd.runtime.loop import TickRecord
-    from dtxd.runtime.recorder import Recorder
-    from dtxd.runtime.robot import Observation
+    from dtxd.control.recorder import Recorder
+    from dtxd.control.robot import Observation
+    from dtxd.control.task import TickRecord
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """The dtxd daemon: the wiring around the control task (Zenoh bridge, supervision, status, recorder).
 
 One process. The drivers feed the state cache from their own threads, and a supervisor thread
-restarts any driver that fell into ERROR. The control task (`dtxd.runtime.loop`) runs the
+restarts any driver that fell into ERROR. The control task (`dtxd.control.task`) runs the
 paper's control at 15 Hz in a thread of its own on the wall clock; every tick it emits a
 record, which the daemon publishes on Zenoh and the recorder stores. Commands from Zenoh arrive
 on the asyncio loop and act on the timeline, the pattern and the e-stop, which the task reads
@@ -21,23 +21,23 @@ from pathlib import Path
 
 import torch
 
+from dtxd.control.build import baseline_policy, build_task, driver_robot, dtxnet_policy, safety_for
+from dtxd.control.devices import Devices, Supervisor, open_devices, wait_for_sensors
+from dtxd.control.recorder import Recorder
+from dtxd.control.robot import Observation
+from dtxd.control.safety import EstopLatch
+from dtxd.control.task import Controller, ControlTask, TickRecord, WallClock
+from dtxd.control.timeline import Timeline, TimelineFull, make_pattern
+from dtxd.daemon.bridge import Bridge
+from dtxd.daemon.logs import log_mode
+from dtxd.daemon.notify import sd_notify
+from dtxd.daemon.status import health, identity
+from dtxd.daemon.storage import estop_path, recording
+from dtxd.daemon.telemetry import publish_tick
+from dtxd.daemon.viewfeed import ViewFeed
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
-from dtxd.runtime.bridge import Bridge
-from dtxd.runtime.commands import CommandError, parse_estop, parse_pattern, parse_target
-from dtxd.runtime.controllers import dtxnet
-from dtxd.runtime.devices import Devices, Supervisor, open_devices, wait_for_sensors
-from dtxd.runtime.logs import log_mode
-from dtxd.runtime.loop import Controller, ControlTask, Staleness, TickRecord, WallClock
-from dtxd.runtime.notify import sd_notify
-from dtxd.runtime.recorder import Recorder
-from dtxd.runtime.robot import DriverRobot, Observation
-from dtxd.runtime.safety import EstopLatch, Safety, SafetyConfig
-from dtxd.runtime.storage import estop_path, recording
-from dtxd.runtime.telemetry import publish_tick, status_document
-from dtxd.runtime.timeline import Timeline, TimelineFull, make_pattern
-from dtxd.runtime.trained import trained_settings
-from dtxd.runtime.viewfeed import ViewFeed
 from dtxd.versions import versions
+from dtxd.wire import CommandError, parse_estop, parse_pattern, parse_target
 
 log = logging.getLogger("dtxd")
 
@@ -46,7 +46,7 @@ class Daemon:
     """The running robot: one instance per process. `controller` replaces DTXNET (eval's baselines).
 
     With DTXNET, the image pipeline, the calibration and the control rate are the checkpoint's;
-    `override_checkpoint` lets config keys set to other values replace them (dtxd.runtime.trained).
+    `override_checkpoint` lets config keys set to other values replace them (dtxd.control.trained).
     """
 
     def __init__(
@@ -60,13 +60,17 @@ class Daemon:
         self.cfg, self.sim, self.seed = cfg, sim, seed
         default_robot = type(cfg.robot)().id
         self.robot = "sim" if sim and cfg.robot.id == default_robot else cfg.robot.id
-        self.checkpoint = Checkpoint(Path(cfg.daemon.model)) if controller is None else None
-        self.model_hash = file_hash(Path(cfg.daemon.model)) if controller is None else None
-        self.trained = trained_settings(cfg, self.checkpoint, override_checkpoint)
+        if controller is None:
+            self.checkpoint = Checkpoint(Path(cfg.daemon.model))
+            self.model_hash = file_hash(Path(cfg.daemon.model))
+            self.policy = dtxnet_policy(cfg, self.checkpoint, override_checkpoint)
+        else:
+            self.checkpoint, self.model_hash = None, None
+            self.policy = baseline_policy(cfg, controller)
+        self.trained, self.controller = self.policy.trained, self.policy.controller
         if self.trained.calibration is None:
             raise ValueError("no sound calibration: set [sound] v_thre and v_ref, or give a DTXNET checkpoint")
-        self.controller = controller or dtxnet(self.checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg))
-        self.safety = Safety(SafetyConfig.of(cfg), EstopLatch(estop_path(cfg, self.robot)))
+        self.safety = safety_for(cfg, self.trained, EstopLatch(estop_path(cfg, self.robot)))
         self.timeline = Timeline()
         start = cfg.daemon.pattern if cfg.daemon.pattern != "auto" else ("constant" if sim else "off")
         self.pattern = make_pattern(start, self.trained.rate, seed)
@@ -79,6 +83,7 @@ class Daemon:
         self.tick_listeners: list = []  # called with each TickRecord (eval records runs)
         self.observers: list = []  # called with each TickRecord and its Observation (eval's .rrd recordings)
         self._state = ("starting", "")
+        self._identity = identity(self)
 
     # -- what it is doing ------------------------------------------------------------------
     @property
@@ -127,7 +132,7 @@ class Daemon:
 
     def status(self) -> dict:
         """The status document (queryable dtxd/<robot>/status)."""
-        return status_document(self)
+        return {**self._identity, **health(self)}
 
     # -- running ---------------------------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
@@ -177,17 +182,15 @@ class Daemon:
             loop.call_soon_threadsafe(stop.set)
 
     def _task(self, dev: Devices, listeners: list) -> ControlTask:
-        c, d = self.cfg, self.cfg.daemon
-        task = ControlTask(
-            DriverRobot(dev, self.trained.image, self.trained.calibration, c.sound.window),
-            self.controller,
-            self.safety,
+        robot = driver_robot(self.cfg, dev, self.trained)
+        task = build_task(
+            self.cfg,
+            robot,
             WallClock(),
-            self.trained.rate,
-            c.control.T_control,
+            self.policy,
+            safety=self.safety,
             timeline=self.timeline,
             pattern=self.pattern,
-            staleness=Staleness(d.stale_joints, d.stale_frame, d.stale_audio),
             listeners=[self._publish, *listeners],
         )
         task.on_mode = log_mode

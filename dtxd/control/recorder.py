@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from dtxd.offline.dataset import DatasetWriter, Step
-from dtxd.runtime.loop import TickRecord
-from dtxd.runtime.robot import Observation
+from dtxd.control.robot import Observation
+from dtxd.control.task import TickRecord
+from dtxd.dataset import DatasetWriter, Step
 
 
 class Recorder:

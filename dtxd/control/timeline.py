@@ -9,24 +9,16 @@ from __future__ import annotations
 
 import bisect
 import threading
-from dataclasses import dataclass
 
 import numpy as np
 
-MAX_VOLUME = 2.0  # the paper's targets are in [0, 2]
+from dtxd.wire import MAX_VOLUME, Target
+
 MAX_PENDING = 10_000  # hits a client may have scheduled at once: a flood cannot exhaust memory
 
 
 class TimelineFull(ValueError):
     """A batch of hits that does not fit in the schedule; none of it was scheduled."""
-
-
-@dataclass(frozen=True, order=True)
-class Target:
-    """One hit asked for: when (host monotonic s) and how loud (task state o)."""
-
-    time: float
-    volume: float
 
 
 class Timeline:

@@ -15,33 +15,17 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
-from dtxd.viewing.codec import camera_jpeg, dtxnet_doc
+from dtxd.config import ViewConfig
+from dtxd.wire import camera_jpeg, dtxnet_doc
 
-if TYPE_CHECKING:  # the config imports ViewConfig, and must not pull in torch
-    from dtxd.runtime.loop import TickRecord
-    from dtxd.runtime.robot import Observation
+if TYPE_CHECKING:  # only types: the view feed runs without the control core
+    from dtxd.control.robot import Observation
+    from dtxd.control.task import TickRecord
 
 log = logging.getLogger(__name__)
 CAMERA, DTXNET = "view/camera", "view/dtxnet"
-
-
-@dataclass(frozen=True)
-class ViewConfig:
-    """What the daemon publishes on the `view/...` keys for `dtxd view`, capped for a remote link."""
-
-    rate: float = 15.0  # Hz, at most this many frames a second on each view key; 0: none
-    width: int = 320  # px, width of the camera JPEG (a 640x480 frame is scaled down, aspect kept)
-    quality: int = 70  # JPEG quality, 1..100
-    dtxnet: bool = True  # publish the silhouette and flow too (view/dtxnet)
-
-    def __post_init__(self) -> None:
-        if not 16 <= self.width <= 1920:
-            raise ValueError(f"view.width must be in 16..1920 px, got {self.width}")
-        if not 1 <= self.quality <= 100:
-            raise ValueError(f"view.quality must be in 1..100, got {self.quality}")
 
 
 class Publisher(Protocol):

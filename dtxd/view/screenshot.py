@@ -1,6 +1,6 @@
 """A PNG of the view of an .rrd recording, taken by rerun's own viewer running headless (docs/view.png).
 
-    python -m dtxd.viewing.screenshot FILE.rrd OUT.png [--size 1920x1080]
+    python -m dtxd.view.screenshot FILE.rrd OUT.png [--size 1920x1080]
 
 It opens the recording in a headless viewer, puts the time cursor a few ticks before the last
 hit (so the plan's bars show a target coming) and saves what the viewer draws. Without a GPU
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
-from dtxd.viewing.readback import times
+from dtxd.view.readback import times
 
 BEFORE_HIT = 3  # ticks before the last hit: the target is in the horizon, the swing under way
 
@@ -62,7 +62,7 @@ def screenshot(rrd: Path, png: Path, size: str = "1920x1080") -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m dtxd.viewing.screenshot", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m dtxd.view.screenshot", description=__doc__.splitlines()[0])
     p.add_argument("rrd", type=Path)
     p.add_argument("png", type=Path)
     p.add_argument("--size", default="1920x1080", help="viewer size in points (1920x1080)")

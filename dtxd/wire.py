@@ -1,4 +1,8 @@
-"""Commands that arrive over Zenoh: JSON payloads with "v": 1, validated before they act.
+"""The wire format: commands in, the documents out (JSON with "v": 1), and the view's encoded frames.
+
+Both the daemon and its clients use this module; it needs neither Zenoh nor the control core.
+
+Commands arrive over Zenoh as JSON payloads with "v": 1, validated before they act.
 
 A command that fails validation raises CommandError with a message naming the problem; the
 bridge answers a `get` with it and drops a bad `put` (counted, logged, published on
@@ -7,19 +11,31 @@ dtxd/<robot>/error). Nothing here touches the robot.
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import time
+import zlib
 from dataclasses import dataclass
 
-from dtxd.runtime.timeline import MAX_VOLUME, Target
+import cv2
+import numpy as np
 
 SCHEMA = 1
+MAX_VOLUME = 2.0  # the paper's targets are in [0, 2]
 MAX_PAYLOAD = 4096  # bytes
 MAX_HITS = 64  # hits in one cmd/target payload
 MAX_AHEAD = 3600.0  # s: the farthest future a hit may be scheduled
 MAX_DEPTH = 8  # nested objects and arrays in one payload; {"hits": [{...}]} is 3
 PATTERNS = ("constant", "random", "off")
+
+
+@dataclass(frozen=True, order=True)
+class Target:
+    """One hit asked for: when (host monotonic s) and how loud (task state o)."""
+
+    time: float
+    volume: float
 
 
 class CommandError(ValueError):
@@ -146,3 +162,102 @@ def parse_estop(payload: bytes) -> EstopCommand:
     if not isinstance(engage, bool):
         raise CommandError(f'"estop" must be true or false, got {engage!r}')
     return EstopCommand(engage)
+
+
+# -- telemetry documents and JSON encoding ---------------------------------------------
+STATE_KEYS = ("time", "tick", "mode", "reason", "angle", "velocity", "torque", "band_peak")
+NOT_CONTROL_KEYS = ("angle", "velocity", "torque", "band_peak", "hit", "t")  # on state, or not for clients
+
+
+def tick_documents(tick: dict) -> dict[str, dict]:
+    """One tick's documents by key, `state`, `control`, and `event/hit` if it struck, from `TickRecord.as_dict()`."""
+    docs = {
+        "state": {**{k: tick[k] for k in STATE_KEYS}, "o": tick["measured"]},
+        "control": {k: v for k, v in tick.items() if k not in NOT_CONTROL_KEYS},
+    }
+    if tick["hit"]:
+        docs["event/hit"] = {"time": tick["time"], "volume": tick["measured"], "band_peak": tick["band_peak"]}
+        docs["event/hit"]["tick"] = tick["tick"]
+    return docs
+
+
+def _finite(doc):
+    """The document with every non-finite float (NaN, +-inf) replaced by None."""
+    if isinstance(doc, float):
+        return doc if math.isfinite(doc) else None
+    if isinstance(doc, dict):
+        return {k: _finite(v) for k, v in doc.items()}
+    if isinstance(doc, list | tuple):
+        return [_finite(v) for v in doc]
+    return doc
+
+
+def dumps(doc: dict) -> str:
+    """A payload: strict JSON (RFC 8259), the schema version "v" first.
+
+    "v" is the schema version and nothing else: a document with a "v" key of its own is refused
+    (ValueError), so no field can hide the version. Strict JSON has no NaN or infinity, so every
+    non-finite float, at any depth, is sent as null (no value); any JSON parser reads every payload.
+    """
+    if "v" in doc:
+        raise ValueError(f'a payload may not carry a "v" of its own ({doc["v"]!r}): "v" is the schema version')
+    body = {"v": SCHEMA, **doc}
+    try:
+        return json.dumps(body, separators=(",", ":"), allow_nan=False)
+    except ValueError:  # a non-finite float somewhere: the slow path, only then
+        return json.dumps(_finite(body), separators=(",", ":"), allow_nan=False)
+
+
+# -- the view's frames ------------------------------------------------------------------
+FLOW_STEP = 1 / 32  # flow units per int8 step: +-127 steps cover +-4 units (+-16 px/frame at flow_scale 4)
+
+
+def camera_jpeg(image: np.ndarray, width: int, quality: int) -> bytes:
+    """An RGB frame as a JPEG at most `width` px wide (aspect kept), at `quality` (1..100)."""
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected an HxWx3 uint8 RGB frame, got {image.shape} {image.dtype}")
+    h, w = image.shape[:2]
+    if w > width:
+        image = cv2.resize(image, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("OpenCV could not encode the camera frame as JPEG")
+    return buf.tobytes()
+
+
+def pack(array: np.ndarray) -> dict:
+    """An array as JSON: its dtype, shape and zlib-compressed bytes in base64."""
+    data = base64.b64encode(zlib.compress(np.ascontiguousarray(array).tobytes(), 1)).decode("ascii")
+    return {"dtype": array.dtype.name, "shape": list(array.shape), "zlib": data}
+
+
+def unpack(doc: dict) -> np.ndarray:
+    """The array of `pack`; ValueError naming what is wrong with a document that is not one."""
+    try:
+        dtype, shape = np.dtype(doc["dtype"]), tuple(int(n) for n in doc["shape"])
+        raw = zlib.decompress(base64.b64decode(doc["zlib"], validate=True))
+    except (KeyError, TypeError, ValueError, zlib.error) as exc:
+        raise ValueError(f"not a packed array (dtype, shape, zlib): {exc}") from None
+    if dtype not in (np.uint8, np.int8) or len(raw) != dtype.itemsize * int(np.prod(shape)):
+        raise ValueError(f"a packed array of {len(raw)} bytes does not hold {dtype.name} {list(shape)}")
+    return np.frombuffer(raw, dtype).reshape(shape)
+
+
+def dtxnet_doc(tick: int, time: float, mask: np.ndarray, flow: np.ndarray) -> dict:
+    """The `view/dtxnet` document: DTXNET's 64x64 silhouette (0/1) and its flow, quantised to int8."""
+    steps = np.clip(np.rint(np.nan_to_num(flow) / FLOW_STEP), -127, 127).astype(np.int8)
+    return {
+        "tick": tick,
+        "time": time,
+        "mask": pack(mask.astype(np.uint8)),
+        "flow": pack(steps),
+        "flow_step": FLOW_STEP,
+    }
+
+
+def read_dtxnet(doc: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The silhouette (uint8) and the flow (2 x H x W float32, in flow_scale units) of a `view/dtxnet` document."""
+    mask, steps = unpack(doc["mask"]), unpack(doc["flow"])
+    if mask.ndim != 2 or steps.shape != (2, *mask.shape):
+        raise ValueError(f"view/dtxnet: a mask {list(mask.shape)} needs a flow [2, *mask], got {list(steps.shape)}")
+    return mask, steps.astype(np.float32) * float(doc["flow_step"])

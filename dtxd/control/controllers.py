@@ -6,12 +6,12 @@ import dataclasses
 
 import numpy as np
 
+from dtxd.control.babble import RandomTorque
+from dtxd.control.robot import Observation
+from dtxd.control.safety import SafetyConfig
 from dtxd.dtxnet.checkpoint import Checkpoint
-from dtxd.dtxnet.config import ControlConfig, PlannerConfig
+from dtxd.dtxnet.config import BabbleConfig, ControlConfig, PlannerConfig
 from dtxd.dtxnet.control import ControlStep, DTXNetController
-from dtxd.runtime.babble import BabbleConfig, RandomTorque
-from dtxd.runtime.robot import Observation
-from dtxd.runtime.safety import SafetyConfig
 
 
 def _hold(u: np.ndarray, horizon: int) -> ControlStep:
@@ -20,8 +20,8 @@ def _hold(u: np.ndarray, horizon: int) -> ControlStep:
     return ControlStep(seq[0].copy(), seq, np.zeros(horizon), float("nan"), 0.0, seq[None], seq[None])
 
 
-class DTXNet:
-    """The paper's real-time optimisation (Sec. II-D) on the observation's joints and image."""
+class BPTTControl:
+    """Control by backpropagation through time (paper Sec. II-D, Eq. 5): DTXNET optimises u over T_control."""
 
     def __init__(self, optimiser: DTXNetController) -> None:
         self.optimiser = optimiser
@@ -70,7 +70,7 @@ class Silent:
 class Ready:
     """DTXNET while a target is in the horizon, a PD hold at the ready pose otherwise (PlannerConfig `ready`)."""
 
-    def __init__(self, inner: DTXNet, config: PlannerConfig, safety: SafetyConfig) -> None:
+    def __init__(self, inner: BPTTControl, config: PlannerConfig, safety: SafetyConfig) -> None:
         self.inner = inner
         self.name = f"{inner.name} + ready posture"
         self.needs_image = inner.needs_image
@@ -114,8 +114,8 @@ class Explore:
 
 def dtxnet(
     checkpoint: Checkpoint, control: ControlConfig, planner: PlannerConfig, safety: SafetyConfig
-) -> DTXNet | Ready:
+) -> BPTTControl | Ready:
     """The DTXNET controller of a checkpoint under the planner's preset."""
     if planner.preset == "paper":
-        return DTXNet(DTXNetController(checkpoint, control))
-    return Ready(DTXNet(DTXNetController(checkpoint, control, planner.quiet)), planner, safety)
+        return BPTTControl(DTXNetController(checkpoint, control))
+    return Ready(BPTTControl(DTXNetController(checkpoint, control, planner.quiet)), planner, safety)

@@ -17,7 +17,7 @@ from drivers.d435 import D435Driver
 from drivers.mic import MicDriver
 from drivers.xm430 import XM430Driver
 from dtxd.config import Config
-from dtxd.runtime.cache import StateCache
+from dtxd.control.cache import StateCache
 
 log = logging.getLogger(__name__)
 FRAME_WAIT = 2.0  # s to wait for the first camera frame and audio before control starts

@@ -29,9 +29,9 @@ from pathlib import Path
 import rerun as rr
 
 from dtxd.clients.client import TIMEOUT, ClientError, follow, open_session
-from dtxd.runtime.bridge import ZenohConfig
-from dtxd.viewing.codec import read_dtxnet
-from dtxd.viewing.scene import Scene, blueprint, open_stream
+from dtxd.config import ZenohConfig
+from dtxd.view.scene import Scene, blueprint, open_stream
+from dtxd.wire import read_dtxnet
 
 log = logging.getLogger(__name__)
 KEYS = ("state", "control", "event/hit", "error", "view/camera", "view/dtxnet")

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from dtxd.runtime.daemon import Daemon
+    from dtxd.daemon.service import Daemon
 
 
 @contextlib.contextmanager

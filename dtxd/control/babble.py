@@ -2,20 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass(frozen=True)
-class BabbleConfig:
-    """Parameters of the random walk, defaults from the paper (Sec. III-B)."""
-
-    du_max: float = 0.1  # N m, largest change per step
-    u_min: float = -0.3  # N m
-    u_max: float = 0.3  # N m
-    theta_min: tuple[float, float] = (-1.2, -1.5)  # rad, shoulder and elbow soft limits
-    theta_max: tuple[float, float] = (0.6, 1.5)  # rad
+from dtxd.dtxnet.config import BabbleConfig
 
 
 class RandomTorque:

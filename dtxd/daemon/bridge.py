@@ -15,130 +15,22 @@ a flood of them is logged as one line per key and second, with a count of the re
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import math
-import re
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import zenoh
 
-from dtxd.runtime.bridge_config import ZenohConfig
-from dtxd.runtime.commands import SCHEMA, CommandError
+from dtxd.config import ZenohConfig
+from dtxd.transport import BridgeError, one_line, session_config
+from dtxd.wire import CommandError, dumps
 
 log = logging.getLogger(__name__)
 COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop")
 TELEMETRY = ("state", "control", "event/hit", "error")
 VIEW = {"view/camera": zenoh.Encoding.IMAGE_JPEG, "view/dtxnet": zenoh.Encoding.APPLICATION_JSON}
 LOG_EVERY = 1.0  # s: at most one log line per key and kind of trouble in this long
-# Config keys that name files, which Zenoh reads at open (and panics or fails on, without the path).
-FILE_KEYS = {
-    "transport/auth/usrpwd/dictionary_file": "user file",
-    "transport/auth/pubkey/public_key_file": "public key file",
-    "transport/auth/pubkey/private_key_file": "private key file",
-    "transport/auth/pubkey/known_keys_file": "known keys file",
-    "transport/link/tls/root_ca_certificate": "TLS root CA certificate",
-    "transport/link/tls/listen_private_key": "TLS listen private key",
-    "transport/link/tls/listen_certificate": "TLS listen certificate",
-    "transport/link/tls/connect_private_key": "TLS connect private key",
-    "transport/link/tls/connect_certificate": "TLS connect certificate",
-}
-
-
-class BridgeError(RuntimeError):
-    """The Zenoh session cannot be set up (an endpoint in use, a bad config); the message is one line."""
-
-
-class ZenohConfigError(BridgeError, ValueError):
-    """A Zenoh config file, or a file it names, that is missing, unreadable or malformed."""
-
-
-def _one_line(exc: BaseException) -> str:
-    """A Zenoh error in one line: without the Rust source locations, a JSON5 error as line and column."""
-    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
-    if m := re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text):
-        return f"line {m[2]}, column {m[3]}: {m[1]}"
-    if (m := re.search(r"-->\s*(\d+):(\d+)", text)) and (msg := re.search(r"=\s*(.+)", text)):
-        return f"line {m[1]}, column {m[2]}: {msg[1].strip()}"
-    return " ".join(text.split()) or type(exc).__name__
-
-
-def _load(path: str) -> zenoh.Config:
-    if not Path(path).is_file():
-        raise ZenohConfigError(f"zenoh config file {path} does not exist")
-    try:
-        return zenoh.Config.from_file(path)
-    except zenoh.ZError as exc:
-        raise ZenohConfigError(f"zenoh config file {path} is not valid: {_one_line(exc)}") from None
-
-
-def _check_files(conf: zenoh.Config, source: str) -> None:
-    """Every file the config names can be read; else one line naming it (Zenoh's own error does not)."""
-    for key, what in FILE_KEYS.items():
-        try:
-            path = json.loads(conf.get_json(key))  # the value as JSON text
-        except (zenoh.ZError, ValueError, TypeError):
-            continue
-        if not isinstance(path, str) or not path:
-            continue
-        try:
-            Path(path).open("rb").close()
-        except OSError as exc:
-            raise ZenohConfigError(f"zenoh {what} {path} ({key} in {source}): {exc.strerror}") from None
-
-
-def session_config(cfg: ZenohConfig, client: bool = False) -> zenoh.Config:
-    """A zenoh.Config: the file (if any), then our keys. `client` makes the CLI's side of it.
-
-    A config file that is missing or malformed, or that names a file (users, keys, certificates)
-    that cannot be read, raises ZenohConfigError with one line naming the file.
-    """
-    conf = _load(cfg.config_file) if cfg.config_file else zenoh.Config()
-    source = cfg.config_file or "the [zenoh] config"
-    try:
-        if client:
-            conf.insert_json5("mode", '"client"')
-            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect or cfg.listen)))
-        else:
-            conf.insert_json5("mode", json.dumps(cfg.mode))
-            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-            if cfg.connect:
-                conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
-        conf.insert_json5("scouting/gossip/enabled", "false")
-    except zenoh.ZError as exc:
-        raise ZenohConfigError(f"zenoh config {source}: {_one_line(exc)}") from None
-    _check_files(conf, source)
-    return conf
-
-
-def _finite(doc):
-    """The document with every non-finite float (NaN, +-inf) replaced by None."""
-    if isinstance(doc, float):
-        return doc if math.isfinite(doc) else None
-    if isinstance(doc, dict):
-        return {k: _finite(v) for k, v in doc.items()}
-    if isinstance(doc, list | tuple):
-        return [_finite(v) for v in doc]
-    return doc
-
-
-def dumps(doc: dict) -> str:
-    """A payload: strict JSON (RFC 8259), the schema version "v" first.
-
-    "v" is the schema version and nothing else: a document with a "v" key of its own is refused
-    (ValueError), so no field can hide the version. Strict JSON has no NaN or infinity, so every
-    non-finite float, at any depth, is sent as null (no value); any JSON parser reads every payload.
-    """
-    if "v" in doc:
-        raise ValueError(f'a payload may not carry a "v" of its own ({doc["v"]!r}): "v" is the schema version')
-    body = {"v": SCHEMA, **doc}
-    try:
-        return json.dumps(body, separators=(",", ":"), allow_nan=False)
-    except ValueError:  # a non-finite float somewhere: the slow path, only then
-        return json.dumps(_finite(body), separators=(",", ":"), allow_nan=False)
 
 
 class _Throttle:
@@ -232,7 +124,7 @@ class Bridge:
         endpoints = ", ".join(where or self._cfg.listen or self._cfg.connect) or "-"
         if "in use" in text or "os error 98" in text:
             return f"{endpoints} is in use: is another dtxd running?"
-        return f"cannot open the Zenoh session ({self._cfg.mode} on {endpoints}): {_one_line(exc)}"
+        return f"cannot open the Zenoh session ({self._cfg.mode} on {endpoints}): {one_line(exc)}"
 
     def close(self) -> None:
         for throttle in (self._bad_puts, self._failures, self._zenoh_errors):
@@ -319,5 +211,5 @@ class Bridge:
         try:
             fn(*args)
         except Exception as exc:
-            if self._zenoh_errors.allow(key, _one_line(exc)):
-                log.warning("zenoh: %s for %s failed: %s", getattr(fn, "__name__", "a call"), key, _one_line(exc))
+            if self._zenoh_errors.allow(key, one_line(exc)):
+                log.warning("zenoh: %s for %s failed: %s", getattr(fn, "__name__", "a call"), key, one_line(exc))

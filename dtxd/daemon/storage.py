@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dtxd.offline.dataset import DatasetWriter
-from dtxd.runtime.recorder import Recorder
+from dtxd.control.recorder import Recorder
+from dtxd.dataset import DatasetWriter
 
 
 def state_dir(cfg) -> Path:

@@ -23,11 +23,11 @@ from typing import Protocol
 
 import numpy as np
 
+from dtxd.control.robot import BusFault, Observation, Robot
+from dtxd.control.safety import Safety, excursion
+from dtxd.control.timeline import Pattern, Timeline, next_horizon
 from dtxd.dtxnet.control import ControlStep, NonFiniteError
 from dtxd.perception.task import onsets
-from dtxd.runtime.robot import BusFault, Observation, Robot
-from dtxd.runtime.safety import Safety, excursion
-from dtxd.runtime.timeline import Pattern, Timeline, next_horizon
 
 log = logging.getLogger(__name__)
 

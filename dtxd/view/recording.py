@@ -1,7 +1,7 @@
 """`.rrd` recordings of a run (`dtxd eval --rerun`, `dtxd collect --rerun`): what `dtxd view` would show.
 
 A `RunRecording` is a tick listener. Each tick becomes the documents the daemon would publish
-(`dtxd.runtime.telemetry.tick_documents`) and the view's frames, through the same `Scene`, so
+(`dtxd.daemon.telemetry.tick_documents`) and the view's frames, through the same `Scene`, so
 a recording opens in the rerun viewer with the live view's panels (`rerun FILE.rrd`). The
 encoding and logging run in a thread of their own: in real time the control thread only queues
 the tick (and a tick the thread cannot take in time is dropped and counted, never waited for);
@@ -15,11 +15,10 @@ import queue
 import threading
 from pathlib import Path
 
-from dtxd.runtime.loop import TickRecord
-from dtxd.runtime.robot import Observation
-from dtxd.runtime.telemetry import tick_documents
-from dtxd.runtime.viewfeed import ViewConfig
-from dtxd.viewing.codec import camera_jpeg
+from dtxd.config import ViewConfig
+from dtxd.control.robot import Observation
+from dtxd.control.task import TickRecord
+from dtxd.wire import camera_jpeg, tick_documents
 
 log = logging.getLogger(__name__)
 BACKLOG = 64  # ticks queued for the recording's thread (about 4 s at 15 Hz)
@@ -44,7 +43,7 @@ class RunRecording:
     """A tick listener that writes a run into an .rrd file, with the view's panels; close() finishes the file."""
 
     def __init__(self, path: Path, name: str, view: ViewConfig | None = None, wait: bool = True) -> None:
-        from dtxd.viewing.scene import Scene, blueprint, open_stream  # rerun only for a run that records
+        from dtxd.view.scene import Scene, blueprint, open_stream  # rerun only for a run that records
 
         self.path, self.view, self.wait = Path(path), view or ViewConfig(), wait
         self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from dtxd.runtime.loop import TickRecord
+from dtxd.control.task import TickRecord
 
 TOLERANCE = 1  # steps: a hit lands if its onset is within this of a target, as in `dtxd eval`
 

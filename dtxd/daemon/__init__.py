@@ -1,0 +1,1 @@
+"""The daemon shell around the control core: Zenoh bridge, telemetry, status, notify, view feed."""

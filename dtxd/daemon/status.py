@@ -1,0 +1,78 @@
+"""The status document (queryable dtxd/<robot>/status): what the daemon is, and how it is doing."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any, Protocol
+
+from dtxd.versions import versions
+
+
+class Running(Protocol):
+    """What the status document reads of a running daemon (dtxd.daemon.service.Daemon)."""
+
+    robot: str
+    mode: str
+    reason: str
+    pattern: Any
+    safety: Any
+    timeline: Any
+    started: float
+    task: Any
+    supervisor: Any
+    bridge: Any
+    view: Any
+    devices: Any
+
+
+def identity(daemon: Any) -> dict:
+    """The part that does not change while the daemon runs, computed once (versions() reads package metadata)."""
+    d = daemon
+    return {
+        "robot": d.robot,
+        "sim": d.sim,
+        "controller": d.controller.name,
+        "model": {
+            "path": d.cfg.daemon.model if d.checkpoint else None,
+            "type": d.checkpoint.type if d.checkpoint else None,
+            "sha256": d.model_hash,
+        },
+        "trained": d.trained.as_dict(),
+        "planner": dataclasses.asdict(d.cfg.planner) if d.checkpoint else None,
+        "control": dataclasses.asdict(d.cfg.control),
+        "versions": versions(),
+    }
+
+
+def _drivers(d: Running) -> dict:
+    if d.devices is None:
+        return {}
+    return {
+        name: {"state": driver.state.value, "error": driver.error}
+        for name, driver in (("bus", d.devices.bus), ("camera", d.devices.camera), ("mic", d.devices.mic))
+    }
+
+
+def health(d: Running) -> dict:
+    """The part that changes: mode, schedule, counters and the drivers' states."""
+    counters = dataclasses.asdict(d.task.counters) if d.task is not None else {}
+    return {
+        "mode": d.mode,
+        "reason": d.reason,
+        "pattern": d.pattern.name,
+        "estop": d.safety.estopped,
+        "pending_targets": len(d.timeline.pending(time.monotonic())),
+        "uptime": time.monotonic() - d.started,
+        "counters": {
+            **counters,
+            "watchdog_expiries": getattr(d.task.robot, "watchdog_expiries", 0) if d.task else 0,
+            "restarts": d.supervisor.restarts if d.supervisor else 0,
+            "commands_rejected": d.bridge.rejected if d.bridge else 0,
+            "commands_clamped": d.safety.clamped,
+            "commands_braked": d.safety.braked,
+            "view_frames_published": d.view.published if d.view else 0,
+            "view_frames_dropped": d.view.dropped if d.view else 0,
+        },
+        "drivers": _drivers(d),
+    }

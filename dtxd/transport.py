@@ -1,0 +1,91 @@
+"""The Zenoh session of the daemon and of its clients: the zenoh.Config that the [zenoh] section makes."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import zenoh
+
+from dtxd.config import ZenohConfig
+
+# Config keys that name files, which Zenoh reads at open (and panics or fails on, without the path).
+FILE_KEYS = {
+    "transport/auth/usrpwd/dictionary_file": "user file",
+    "transport/auth/pubkey/public_key_file": "public key file",
+    "transport/auth/pubkey/private_key_file": "private key file",
+    "transport/auth/pubkey/known_keys_file": "known keys file",
+    "transport/link/tls/root_ca_certificate": "TLS root CA certificate",
+    "transport/link/tls/listen_private_key": "TLS listen private key",
+    "transport/link/tls/listen_certificate": "TLS listen certificate",
+    "transport/link/tls/connect_private_key": "TLS connect private key",
+    "transport/link/tls/connect_certificate": "TLS connect certificate",
+}
+
+
+class BridgeError(RuntimeError):
+    """The Zenoh session cannot be set up (an endpoint in use, a bad config); the message is one line."""
+
+
+class ZenohConfigError(BridgeError, ValueError):
+    """A Zenoh config file, or a file it names, that is missing, unreadable or malformed."""
+
+
+def one_line(exc: BaseException) -> str:
+    """A Zenoh error in one line: without the Rust source locations, a JSON5 error as line and column."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+    if m := re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text):
+        return f"line {m[2]}, column {m[3]}: {m[1]}"
+    if (m := re.search(r"-->\s*(\d+):(\d+)", text)) and (msg := re.search(r"=\s*(.+)", text)):
+        return f"line {m[1]}, column {m[2]}: {msg[1].strip()}"
+    return " ".join(text.split()) or type(exc).__name__
+
+
+def _load(path: str) -> zenoh.Config:
+    if not Path(path).is_file():
+        raise ZenohConfigError(f"zenoh config file {path} does not exist")
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"zenoh config file {path} is not valid: {one_line(exc)}") from None
+
+
+def _check_files(conf: zenoh.Config, source: str) -> None:
+    """Every file the config names can be read; else one line naming it (Zenoh's own error does not)."""
+    for key, what in FILE_KEYS.items():
+        try:
+            path = json.loads(conf.get_json(key))  # the value as JSON text
+        except (zenoh.ZError, ValueError, TypeError):
+            continue
+        if not isinstance(path, str) or not path:
+            continue
+        try:
+            Path(path).open("rb").close()
+        except OSError as exc:
+            raise ZenohConfigError(f"zenoh {what} {path} ({key} in {source}): {exc.strerror}") from None
+
+
+def session_config(cfg: ZenohConfig, client: bool = False) -> zenoh.Config:
+    """A zenoh.Config: the file (if any), then our keys. `client` makes the CLI's side of it.
+
+    A config file that is missing or malformed, or that names a file (users, keys, certificates)
+    that cannot be read, raises ZenohConfigError with one line naming the file.
+    """
+    conf = _load(cfg.config_file) if cfg.config_file else zenoh.Config()
+    source = cfg.config_file or "the [zenoh] config"
+    try:
+        if client:
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect or cfg.listen)))
+        else:
+            conf.insert_json5("mode", json.dumps(cfg.mode))
+            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+            if cfg.connect:
+                conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+        conf.insert_json5("scouting/gossip/enabled", "false")
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"zenoh config {source}: {one_line(exc)}") from None
+    _check_files(conf, source)
+    return conf

@@ -1,0 +1,1 @@
+"""Seeing the robot: the live viewer, its scene, recordings and screenshots."""
