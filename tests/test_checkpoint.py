@@ -11,24 +11,10 @@ import torch
 
 from dtxd.config import Config
 from dtxd.control.trained import trained_settings
-from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
-from dtxd.dtxnet.train import TrainResult
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
-
-SHIPPED = Path(__file__).parents[1] / "models" / "dtxnet-3+.pt"
-
-
-def variant(folder: Path, image: ImageConfig | None = None, control_rate: float | None = None) -> Path:
-    """The shipped 3+ saved again, with another image config and a control rate."""
-    ck = Checkpoint(SHIPPED)
-    result = TrainResult(ck.model, ck.data["best_epoch"], ck.data["best_val_L_o"])
-    path = folder / "dtxnet-3+.pt"
-    image = image or ck.image_config
-    args = (ck.train_config, ck.normalisation, ck.calibration, image, ck.data["datasets"])
-    checkpoint.save(path, result, *args, control_rate=control_rate)
-    return path
+from tests.support.checkpoints import SHIPPED, variant
 
 
 def _with(cfg: Config, section: str, **values) -> Config:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -18,8 +17,9 @@ from dtxd.config import Config, DaemonConfig, ZenohConfig
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.transport import session_config
+from tests.support.loopback import free_port
 
-PORT = 17447 + os.getpid() % 1000
+PORT = free_port()  # one style of port picking: the OS's free loopback port
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import subprocess
 import sys
 import time
@@ -18,9 +17,12 @@ from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.perception.image import ImageConfig, silhouette
-from tests.test_checkpoint import SHIPPED, variant
+from tests.support.checkpoints import SHIPPED, variant
+from tests.support.loopback import free_port
 
-PORT = 21447 + os.getpid() % 1000
+PORT = free_port()  # one style of port picking: the OS's free loopback port
+PORT_1 = free_port()
+PORT_2 = free_port()
 
 
 def _config_file(folder: Path, port: int) -> Path:
@@ -39,7 +41,7 @@ def test_dtxd_run_refuses_an_image_key_that_differs_from_the_shipped_checkpoint(
 
 
 def test_dtxd_run_starts_with_the_override(tmp_path: Path) -> None:
-    argv = ["--config", str(_config_file(tmp_path, PORT + 1)), "run", "--sim", "--override-checkpoint"]
+    argv = ["--config", str(_config_file(tmp_path, PORT_1)), "run", "--sim", "--override-checkpoint"]
     proc = subprocess.run(
         [sys.executable, "-m", "dtxd.cli", *argv, "--seconds", "3"], capture_output=True, text=True, timeout=180
     )
@@ -58,7 +60,7 @@ def test_the_running_daemon_perceives_and_ticks_as_its_checkpoint_says(
         Config(),
         image=ImageConfig(threshold=threshold),
         daemon=DaemonConfig(model=str(ck.path), pattern="constant"),
-        zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT + 2}",)),
+        zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT_2}",)),
     )
     seen, records = [], []
     with running_in_thread(Daemon(cfg, sim=True, seed=1, override_checkpoint=override)) as daemon:

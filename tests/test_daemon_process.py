@@ -6,11 +6,8 @@ import itertools
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -19,43 +16,12 @@ import zenoh
 
 from dtxd.config import ZenohConfig
 from dtxd.transport import session_config
+from tests.support.loopback import free_port
+from tests.support.notify import Notifications
 
-PORT = 18447 + os.getpid() % 1000
-
-
-class Notifications:
-    """A listening NOTIFY_SOCKET, drained by a thread as systemd drains it."""
-
-    def __init__(self) -> None:
-        self.path = os.path.join(tempfile.mkdtemp(prefix="dtxd-"), "notify")  # unix paths stay short
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind(self.path)
-        self.sock.settimeout(0.2)
-        self.got: list[tuple[float, str]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._drain, daemon=True)
-        self._thread.start()
-
-    def _drain(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(4096).decode()
-            except TimeoutError:
-                continue
-            self.got += [(time.monotonic(), m) for m in data.split("\n") if m]
-
-    def wait_for(self, message: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if any(m == message for _, m in self.got):
-                return True
-            time.sleep(0.1)
-        return False
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        self.sock.close()
+PORT = free_port()  # one style of port picking: the OS's free loopback port
+PORT_1 = free_port()
+PORT_2 = free_port()
 
 
 def _start_sim(cfg: Path, notes: Notifications, log: Path, **popen) -> subprocess.Popen:
@@ -108,7 +74,7 @@ def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_m
 def test_ctrl_c_on_dtxd_sim_stops_it_cleanly_with_the_torque_off(small_model: Path, tmp_path: Path) -> None:
     # Ctrl-C in a terminal signals the whole process group, the servo twin's server with it.
     cfg = tmp_path / "dtxd.toml"
-    cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT + 2}"]\n')
+    cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT_2}"]\n')
     notes = Notifications()
     log = tmp_path / "daemon.log"
     proc = _start_sim(cfg, notes, log, start_new_session=True)
@@ -133,7 +99,7 @@ def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_mo
     # A real optimisation made slow by its settings: 2000 candidates over 60 steps, every tick
     # (the paper's planner: the ready posture would not plan without a target).
     cfg = tmp_path / "slow.toml"
-    port = PORT + 1
+    port = PORT_1
     cfg.write_text(
         f'[daemon]\nmodel = "{small_model}"\npattern = "off"\n[control]\nT_control = 60\nN1 = 2000\nN2 = 2000\n'
         '[planner]\npreset = "paper"\n'

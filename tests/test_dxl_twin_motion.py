@@ -15,7 +15,7 @@ import pytest
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead
 
 from sim.dxl_profile import ACC_UNIT, VEL_UNIT
-from tests.dxl_sdk import pulses, read, run_for, twin_rig, write
+from tests.support.dxl_sdk import pulses, read, run_for, twin_rig, write
 
 MODE, DRIVE_MODE, SHUTDOWN, TORQUE, HW_ERROR = 11, 10, 63, 64, 70
 GOAL_PWM, GOAL_CURRENT, GOAL_VELOCITY, PROFILE_ACC, PROFILE_VEL, GOAL_POSITION = 100, 102, 104, 108, 112, 116

@@ -20,7 +20,7 @@ from dynamixel_sdk import (
 )
 
 from drivers.xm430_port import SCAN_BAUDRATES, scan
-from tests.dxl_sdk import pulses, read, twin_rig, write
+from tests.support.dxl_sdk import pulses, read, twin_rig, write
 
 ADDR_BAUD, ADDR_MODE, ADDR_TORQUE, ADDR_LED, ADDR_HW_ERROR = 8, 11, 64, 65, 70
 ADDR_REGISTERED, ADDR_GOAL_POSITION, ADDR_MOVING = 69, 116, 122

@@ -23,9 +23,11 @@ from dtxd.control.timeline import MAX_PENDING
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.transport import session_config
-from tests.test_daemon_process import Notifications
+from tests.support.loopback import free_port
+from tests.support.notify import Notifications
 
-PORT = 19447 + os.getpid() % 1000
+PORT = free_port()  # one style of port picking: the OS's free loopback port
+PORT_1 = free_port()
 UNIT = Path(__file__).parents[1] / "systemd" / "dtxd.service"
 
 
@@ -81,7 +83,7 @@ def daemon(small_model, tmp_path_factory):
         daemon=DaemonConfig(
             model=str(small_model), pattern="constant", state_dir=str(tmp_path_factory.mktemp("state"))
         ),
-        zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT + 1}",)),
+        zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT_1}",)),
     )
     with running_in_thread(Daemon(cfg, sim=True, seed=2)) as d:
         yield d

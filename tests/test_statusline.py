@@ -16,7 +16,7 @@ from dtxd.daemon.threaded import running_in_thread
 from dtxd.experiments.evaluate import calibration_for, run_lockstep, tick_series
 from dtxd.experiments.metrics import match
 from dtxd.perception.task import onsets
-from tests.loopback import free_port
+from tests.support.loopback import free_port
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 

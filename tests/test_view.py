@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from dtxd.view.readback import column, rate, times
-from tests.loopback import free_port, wait_for
+from tests.support.loopback import free_port, wait_for
 
 ROOT = Path(__file__).parents[1]
 CLI = [sys.executable, "-m", "dtxd.cli"]

@@ -15,7 +15,7 @@ from dtxd.control.robot import Observation
 from dtxd.control.task import TickRecord
 from dtxd.daemon.viewfeed import CAMERA, DTXNET, ViewFeed
 from dtxd.wire import FLOW_STEP, camera_jpeg, dtxnet_doc, read_dtxnet, unpack
-from tests.loopback import wait_for
+from tests.support.loopback import wait_for
 
 RNG = np.random.default_rng(0)
 IMAGE = RNG.integers(0, 255, (480, 640, 3), dtype=np.uint8)

@@ -23,7 +23,7 @@ from dtxd.config import ZenohConfig
 from dtxd.daemon.bridge import Bridge
 from dtxd.transport import session_config
 from dtxd.wire import dumps, parse_pattern, parse_target
-from tests.loopback import free_port, wait_for
+from tests.support.loopback import free_port, wait_for
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
 USERS = {"operator": "op-secret", "viewer": "view-secret", "dtxd": "daemon-secret"}
