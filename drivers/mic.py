@@ -14,7 +14,7 @@ So the driver maps the sample clock (index / rate) onto the host clock with a `C
 the offset, and the host time of sample i is `offset + i / rate`. The minimum rejects the jitter
 of late callbacks; the minimum of the last 2 s lets the estimate follow the drift between the
 ADC's crystal and the host clock, at up to 500 ppm. The estimate is later than the true capture
-time by the smallest transport latency, which lies within one block (on the twin: about 0.2 ms).
+time by the smallest transport latency, which lies within one block.
 `window(t, n)` uses it to return the n samples that end at host time t, e.g. a control tick.
 
 Losses are counted and logged, never silent:

@@ -75,7 +75,7 @@ class DrumSynth:
 
 
 def drum_filter():
-    """scipy's lfilter, imported on first use: scipy.signal takes 2 s to import, and renderers never need it.
+    """scipy's lfilter, imported on first use: scipy.signal is slow to import, and renderers never need it.
 
     Whatever runs the world in real time calls this first (`TwinRig`), or the first strike would
     stall the world for that long.

@@ -96,6 +96,12 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=_needs_collection)  # stable: the order within each group is kept
 
 
+def pytest_itemcollected(item: pytest.Item) -> None:
+    """A test on the killed collection waits a minute for it: slow (before -m selects)."""
+    if _needs_collection(item):
+        item.add_marker(pytest.mark.slow)
+
+
 def pytest_collection_finish(session: pytest.Session) -> None:
     global _collection
     if any(_needs_collection(item) for item in session.items):

@@ -33,6 +33,7 @@ def test_runner_names_an_unknown_benchmark() -> None:
         main(["warp_drive"])
 
 
+@pytest.mark.slow
 def test_collect_wall_times_a_lockstep_collection_that_writes_every_step() -> None:
     from benchmarks import collect_wall
 

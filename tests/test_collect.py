@@ -102,6 +102,7 @@ def test_a_controller_run_records_the_default_model_striking_constant_targets(tm
     assert not np.array_equal(open_run(noisy).arrays["command"], run.arrays["command"])
 
 
+@pytest.mark.slow
 def test_an_oracle_run_records_the_oracle_striking_on_the_lockstep_world(tmp_path: Path, capsys) -> None:
     out = tmp_path / "oracle.zarr"
     args = ["--config", "models/sim.toml", "collect", "--sim", "--steps", "45", "--seed", "400"]

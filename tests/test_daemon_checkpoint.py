@@ -40,6 +40,7 @@ def test_dtxd_run_refuses_an_image_key_that_differs_from_the_shipped_checkpoint(
     )
 
 
+@pytest.mark.slow
 def test_dtxd_run_starts_with_the_override(tmp_path: Path) -> None:
     argv = ["--config", str(_config_file(tmp_path, PORT_1)), "run", "--sim", "--override-checkpoint"]
     proc = subprocess.run(

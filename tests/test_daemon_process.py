@@ -36,6 +36,7 @@ def _start_sim(cfg: Path, notes: Notifications, log: Path, **popen) -> subproces
         )
 
 
+@pytest.mark.slow
 def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_model: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n')
@@ -71,6 +72,7 @@ def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_m
     assert "[sim run]" in text  # the log carries the robot and the mode
 
 
+@pytest.mark.slow
 def test_ctrl_c_on_dtxd_sim_stops_it_cleanly_with_the_torque_off(small_model: Path, tmp_path: Path) -> None:
     # Ctrl-C in a terminal signals the whole process group, the servo twin's server with it.
     cfg = tmp_path / "dtxd.toml"

@@ -19,6 +19,7 @@ def _hits_and_score(r: dict) -> np.ndarray:
     return np.array([r["n_hits"] * 60.0 / SECONDS, r["score"]])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("controller", ["type0", "default"])  # default: 1- under the ready planner
 def test_real_time_agrees_with_lockstep_within_the_seeds_spread(controller: str) -> None:
     cfg = load(MODELS / "sim.toml")

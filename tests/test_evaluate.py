@@ -12,6 +12,7 @@ import pytest
 from dtxd.cli import main
 
 
+@pytest.mark.slow
 def test_a_tiny_lockstep_eval_over_two_seeds_writes_its_table_json_and_plots(
     small_model: Path, tmp_path: Path, capsys
 ) -> None:
@@ -63,6 +64,7 @@ def test_lockstep_runs_are_deterministic_per_seed(small_model: Path) -> None:
     assert not np.array_equal(a["target"], other["target"])
 
 
+@pytest.mark.slow
 def test_a_real_time_eval_runs_the_daemon_through_the_drivers(small_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "eval"
     args = ["eval", "--controllers", "type0", "--targets", "constant", "--minutes", "0.15"]

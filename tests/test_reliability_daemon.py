@@ -49,6 +49,7 @@ def _start(argv: list[str], notes: Notifications, log: Path, state: Path) -> sub
     return proc
 
 
+@pytest.mark.slow
 def test_the_units_command_line_starts_and_an_estop_survives_a_crash(small_model: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text(f'[daemon]\nmodel = "{small_model}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n')
@@ -143,6 +144,7 @@ def test_every_telemetry_payload_is_strict_json_with_the_schema_version(daemon) 
     assert all("band_peak" in d for d in hits)
 
 
+@pytest.mark.slow
 def test_a_failing_servo_bus_is_published_every_tick_and_its_restart_counted(daemon) -> None:
     zcfg, restarts = daemon.cfg.zenoh, daemon.counters["restarts"]
     with zenoh.open(session_config(zcfg, client=True)) as s:

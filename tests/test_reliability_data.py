@@ -232,6 +232,7 @@ def _n_steps(path: Path) -> int:
         return 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_collect_stops_cleanly_on_a_signal(tmp_path: Path, sig: signal.Signals) -> None:
     out, tmp = tmp_path / "babble.zarr", tmp_path / "tmp"

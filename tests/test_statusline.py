@@ -8,6 +8,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from dtxd.config import Config, DaemonConfig, ZenohConfig, load
 from dtxd.daemon.service import Daemon
@@ -36,6 +37,7 @@ def test_the_tally_counts_as_the_eval_matches() -> None:
         assert tally.landed == landed and tally.unrequested == len(got) - landed
 
 
+@pytest.mark.slow
 def test_the_line_shows_the_daemons_counters(small_model: Path) -> None:
     zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",))
     cfg = dataclasses.replace(Config(), daemon=DaemonConfig(model=str(small_model), pattern="constant"), zenoh=zcfg)

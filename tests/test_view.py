@@ -41,6 +41,7 @@ def daemon(tmp_path_factory):
         proc.wait(timeout=30)
 
 
+@pytest.mark.slow
 def test_view_save_records_the_image_silhouette_joints_and_o_at_the_tick_rate(daemon, tmp_path: Path) -> None:
     cfg, _, log = daemon
     rrd = tmp_path / "view.rrd"
@@ -65,6 +66,7 @@ def test_view_save_records_the_image_silhouette_joints_and_o_at_the_tick_rate(da
     assert len(horizons) >= 100 and all(h[0]["shape"] == [8] for h in horizons)
 
 
+@pytest.mark.slow
 def test_watch_and_view_say_so_and_exit_2_when_the_daemon_is_killed(daemon, tmp_path: Path) -> None:
     cfg, proc, _ = daemon
     out, rrd = tmp_path / "watch.out", tmp_path / "until-killed.rrd"

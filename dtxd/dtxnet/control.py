@@ -71,7 +71,7 @@ class DTXNetController:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Plan once on a zero state and forget it: torch's first call is slow (90 ms here), a first-tick overrun."""
+        """Plan once on a zero state and forget it: torch's first call is slow enough to overrun the first tick."""
         m = self.model.config
         joints = self.checkpoint.normalisation.invert(np.zeros(m.joint_dim, np.float32)) if m.uses_joints else None
         image = np.zeros((3, IMAGE_SIZE, IMAGE_SIZE), np.float32) if m.uses_image else None
