@@ -15,11 +15,13 @@ from pathlib import Path
 import pytest
 import zarr
 
+from dtxd.config import Config
 from dtxd.dataset import open_run
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.data import split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, train
+from dtxd.offline.collect import collect
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate
 from sim.world import World
@@ -125,9 +127,15 @@ def killed_run() -> tuple[Path, int]:
 
 
 @pytest.fixture(scope="session")
-def small_model(killed_run, tmp_path_factory) -> Path:
-    """A 3+ DTXNET trained for a few epochs on the session's twin run."""
-    run = open_run(killed_run[0])
+def lockstep_run(tmp_path_factory) -> Path:
+    """60 s of the paper's babbling, collected on the lockstep world (seconds, not a minute)."""
+    return collect(Config(), tmp_path_factory.mktemp("lockstep") / "babble.zarr", sim=True, steps=900, lockstep=True)
+
+
+@pytest.fixture(scope="session")
+def small_model(lockstep_run, tmp_path_factory) -> Path:
+    """A 3+ DTXNET trained for a few epochs on the session's lockstep run."""
+    run = open_run(lockstep_run)
     cal = calibrate(run.arrays["v"])
     cfg = TrainConfig(epochs=3, train_fraction=0.6)
     windows = split_windows([run], cfg.T_train, cal, cfg.train_fraction)

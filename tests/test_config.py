@@ -121,7 +121,7 @@ def test_every_float_key_has_a_documented_range() -> None:
 
     from dtxd.config import RANGES
 
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    docs = (Path(__file__).parents[1] / "docs" / "config.md").read_text()
     cfg = Config()
     for section in dataclasses.fields(Config):
         value = getattr(cfg, section.name)
@@ -131,7 +131,7 @@ def test_every_float_key_has_a_documented_range() -> None:
                 key = f"{section.name}.{f.name}"
                 keys = [k for k in RANGES if k == key or k.startswith(f"{key}[")]
                 assert keys, f"{key} has no range"
-                assert all(f"`{k}`" in readme for k in keys), f"{key}'s range is not in the README"
+                assert all(f"`{k}`" in docs for k in keys), f"{key}'s range is not in docs/config.md"
 
 
 def test_the_config_imports_without_torch_zenoh_or_pyrealsense2() -> None:

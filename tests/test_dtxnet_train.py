@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from dtxd.cli import main
-from dtxd.config import Config, load
+from dtxd.config import load
 from dtxd.dataset import open_run
 from dtxd.dtxnet import checkpoint
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
@@ -23,17 +23,11 @@ from dtxd.dtxnet.control import ControlConfig, DTXNetController
 from dtxd.dtxnet.data import _clean_starts, split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, evaluate, train
-from dtxd.offline.collect import collect
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate, task_loss
 
 # 60 % trains: the validation part (24 s of babbling) then holds several hits.
 CFG = TrainConfig(epochs=12, batch_size=32, seed=0, train_fraction=0.6)
-
-
-@pytest.fixture(scope="module")
-def lockstep_run(tmp_path_factory) -> Path:
-    return collect(Config(), tmp_path_factory.mktemp("lockstep") / "babble.zarr", sim=True, steps=900, lockstep=True)
 
 
 @pytest.fixture(scope="module")
@@ -148,14 +142,14 @@ def test_the_controller_sends_u_of_step_1_within_limits_and_improves_on_its_cand
     assert shifted.u_seq.shape == (8, 2)
 
 
-def test_dtxd_calibrate_and_train_from_the_command_line(tmp_path: Path, killed_run, capsys) -> None:
+def test_dtxd_calibrate_and_train_from_the_command_line(tmp_path: Path, lockstep_run, capsys) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text("[train]\nbatch_size = 64\n")
-    assert main(["--config", str(cfg), "calibrate", str(killed_run[0])]) == 0
+    assert main(["--config", str(cfg), "calibrate", str(lockstep_run)]) == 0
     assert load(cfg).sound.calibration() is not None
     out = tmp_path / "models"
     assert (
-        main(["--config", str(cfg), "train", str(killed_run[0]), "--type", "1-", "--epochs", "2", "--out", str(out)])
+        main(["--config", str(cfg), "train", str(lockstep_run), "--type", "1-", "--epochs", "2", "--out", str(out)])
         == 0
     )
     assert (out / "dtxnet-1-.pt").is_file() and (out / "losses.png").stat().st_size > 10_000
@@ -168,6 +162,6 @@ def test_dtxd_calibrate_and_train_from_the_command_line(tmp_path: Path, killed_r
     assert all("val L_o" in line for line in epochs)
 
 
-def test_train_without_calibration_says_what_to_do(tmp_path: Path, killed_run, capsys) -> None:
-    assert main(["train", str(killed_run[0]), "--epochs", "1", "--out", str(tmp_path)]) == 2
+def test_train_without_calibration_says_what_to_do(tmp_path: Path, lockstep_run, capsys) -> None:
+    assert main(["train", str(lockstep_run), "--epochs", "1", "--out", str(tmp_path)]) == 2
     assert "dtxd calibrate" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""The README's locked-down Zenoh config (systemd/zenoh-locked.json5) does what it says, on loopback.
+"""The locked-down Zenoh config of docs/zenoh.md (systemd/zenoh-locked.json5) does what it says, on loopback.
 
 The daemon's side is a real Bridge opened with the shipped file (only the user file's path
 swapped for the test's); the others are client sessions with their own user and password.
@@ -197,6 +197,6 @@ def test_a_client_with_a_wrong_password_cannot_connect(daemon_side) -> None:
         _client(cfg, "operator", "guess")
 
 
-def test_the_readme_shows_the_shipped_file() -> None:
+def test_the_docs_show_the_shipped_file() -> None:
     body = "\n".join(line for line in LOCKED.read_text().splitlines() if not line.startswith("//"))
-    assert body in (LOCKED.parent.parent / "README.md").read_text()
+    assert body in (LOCKED.parent.parent / "docs" / "zenoh.md").read_text()

@@ -1,7 +1,7 @@
 """`.rrd` recordings of a run (`dtxd eval --rerun`, `dtxd collect --rerun`): what `dtxd view` would show.
 
 A `RunRecording` is a tick listener. Each tick becomes the documents the daemon would publish
-(`dtxd.daemon.telemetry.tick_documents`) and the view's frames, through the same `Scene`, so
+(`dtxd.wire.tick_documents`) and the view's frames, through the same `Scene`, so
 a recording opens in the rerun viewer with the live view's panels (`rerun FILE.rrd`). The
 encoding and logging run in a thread of their own: in real time the control thread only queues
 the tick (and a tick the thread cannot take in time is dropped and counted, never waited for);
@@ -76,7 +76,7 @@ class RunRecording:
                     log.exception("rerun recording %s: a tick could not be written (counting the rest)", self.path)
 
     def _write(self, rec: TickRecord, obs: Observation | None) -> None:
-        docs = tick_documents(rec)
+        docs = tick_documents(rec.as_dict())
         self.scene.at(rec.tick, rec.time, rec.t)
         self.scene.state(docs["state"])
         self.scene.control(docs["control"])
