@@ -160,7 +160,7 @@ def _expected_errors() -> tuple[type[Exception], ...]:
     Config, dataset and checkpoint errors are ValueErrors. The others come from modules a command
     may never load, so only those already imported are named: `dtxd status` need not load torch.
     """
-    names = {"drivers.base": "DriverError", "dtxd.clients.client": "ClientError", "dtxd.daemon.bridge": "BridgeError"}
+    names = {"drivers.base": "DriverError", "dtxd.clients.client": "ClientError", "dtxd.transport": "BridgeError"}
     return (ValueError, *(getattr(sys.modules[m], n) for m, n in names.items() if m in sys.modules))
 
 
