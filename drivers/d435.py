@@ -22,12 +22,23 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import pyrealsense2 as rs
 
 from drivers.base import DeviceNotFound, Driver, DriverError
 from drivers.d435_config import D435Config
 
+try:
+    import pyrealsense2 as rs
+except ImportError:  # an install without the [camera] extra (no wheels for aarch64): said when a camera is opened
+    rs = None
+
 log = logging.getLogger(__name__)
+MISSING = "the RealSense camera needs pyrealsense2, which is not installed: pip install 'dtxd[camera]'"
+
+
+def require_realsense() -> None:
+    """DriverError naming the missing extra, on an install without pyrealsense2."""
+    if rs is None:
+        raise DriverError(MISSING)
 
 
 @dataclass(frozen=True)
@@ -116,6 +127,7 @@ class D435Driver(Driver):
     # -- lifecycle hooks -------------------------------------------------------------------
     def _on_configure(self) -> None:
         """Find the camera, its colour sensor and the profile, and open the sensor."""
+        require_realsense()
         cfg = self.config
         if self._given_device is not None:
             candidates = [self._given_device]

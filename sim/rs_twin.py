@@ -26,6 +26,8 @@ TWIN_NAME = "Intel RealSense D435 (dtxd twin)"
 TWIN_SERIAL = "twin-d435"
 SENSOR_NAME = "RGB Camera"  # what a real D435 calls its colour sensor
 D435_PRODUCT_ID = "0B07"  # USB product id of the D435
+TWIN_FIRMWARE = "5.16.0.1"  # a D435 firmware of the twin's time, for `dtxd cameras`
+TWIN_USB = "3.2"  # the USB type a D435 reports on a USB 3 port
 
 
 def pinhole_intrinsics(camera: CameraParams) -> rs.intrinsics:
@@ -53,6 +55,8 @@ class RealSenseTwin:
         self.device.register_info(rs.camera_info.serial_number, serial)
         self.device.register_info(rs.camera_info.product_line, "D400")
         self.device.register_info(rs.camera_info.product_id, D435_PRODUCT_ID)
+        self.device.register_info(rs.camera_info.firmware_version, TWIN_FIRMWARE)
+        self.device.register_info(rs.camera_info.usb_type_descriptor, TWIN_USB)
         self.sensor = self.device.add_sensor(SENSOR_NAME)
         self.intrinsics = pinhole_intrinsics(self.camera)
         stream = rs.video_stream()
