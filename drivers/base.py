@@ -49,6 +49,11 @@ class CommError(DriverError):
     """The transport failed after its retries: timeouts, corrupt or short packets."""
 
 
+class PortError(CommError):
+    """The port itself failed: the OS or the serial library raised (an unplugged USB adapter, a
+    second program reading the port). Not retried: the driver goes to ERROR and is reopened."""
+
+
 class HardwareFault(DriverError):
     """The device reports a fault of its own (e.g. a servo's Hardware Error Status)."""
 

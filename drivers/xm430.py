@@ -21,7 +21,16 @@ from typing import TypeVar
 
 import numpy as np
 
-from drivers.base import CommError, DeviceNotFound, Driver, DriverError, HardwareFault, LifecycleError, State
+from drivers.base import (
+    CommError,
+    DeviceNotFound,
+    Driver,
+    DriverError,
+    HardwareFault,
+    LifecycleError,
+    PortError,
+    State,
+)
 from drivers.xm430_bus import XM430Bus
 from drivers.xm430_table import (
     ADDR_BUS_WATCHDOG,
@@ -75,6 +84,13 @@ class XM430Config:
             raise ValueError(f"torque_limit must be in (0, {TORQUE_CEILING}] N m, got {self.torque_limit}")
         if self.retries < 0:
             raise ValueError("retries must be >= 0")
+        if not 0 <= self.zero_position <= 4095:
+            # A zero beyond one turn reads the arm tens of radians away (20480: -26.5 rad at the
+            # hard stops), which every limit downstream then fights at full torque.
+            raise ValueError(
+                f"xm430.zero_position must be 0..4095 (a Present Position within one encoder turn),"
+                f" got {self.zero_position}"
+            )
 
 
 @dataclass(frozen=True)
@@ -101,6 +117,7 @@ class XM430Driver(Driver):
         self.watchdog_expiries = 0  # reads that found the servos stopped by their watchdog
         self._watchdog_armed = False  # set by the first command after activation
         self.torque_losses = 0  # reads that found an armed servo with Torque Enable 0
+        self.fault_stops = 0  # torque-offs tried at once after a port fault (they fail when it is unplugged)
 
     @property
     def retried(self) -> int:
@@ -111,6 +128,11 @@ class XM430Driver(Driver):
     def comm_errors(self) -> int:
         """Transactions that failed after all retries."""
         return self._bus.comm_errors
+
+    @property
+    def port_errors(self) -> int:
+        """Transactions that the port itself failed (an unplug, a second reader): PortError."""
+        return self._bus.port_errors
 
     # -- threading -------------------------------------------------------------------------
     def _on_bus(self, fn: Callable[[], R]) -> R:
@@ -295,7 +317,24 @@ class XM430Driver(Driver):
             return fn()
         except DriverError as exc:
             self.fail(str(exc))
+            if isinstance(exc, PortError):
+                self._fault_stop()
             raise
+
+    def _fault_stop(self) -> None:
+        """After a port fault, torque off at once where the servos still hear us.
+
+        The port may only have lost a reply to a second reader: the servos then still take the
+        torque-off, even when its reply is stolen too. Unplugged, it fails, and the Bus Watchdog
+        stops the arm instead. Either way the supervisor reopens the port later.
+        """
+        self.fault_stops += 1
+        try:
+            self._torque_off()
+        except DriverError as exc:
+            log.warning(
+                "%s: torque off after the port fault failed (the Bus Watchdog stops the arm): %s", self.name, exc
+            )
 
     # -- maintenance -----------------------------------------------------------------------
     def rearm(self) -> None:

@@ -2,17 +2,21 @@
 
 `XM430Bus` is used from one thread only (the driver's bus thread): dynamixel-sdk busy-waits and
 its port lock is a plain flag. Each transaction is retried a bounded number of times on a
-timeout or a corrupt packet; a servo's error byte is raised as it is, without a retry.
+timeout or a corrupt packet; a servo's error byte is raised as it is, without a retry. Any
+other exception on the way (pyserial's SerialException, OSError, termios.error: an unplugged
+adapter, a second program reading the port) is a `PortError` at once, after clearing the SDK's
+busy flag, which it would otherwise leave set ("Port is in use!" for every later transaction).
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import NoReturn, TypeVar
 
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncWrite, PacketHandler
 
-from drivers.base import CommError, DriverError, HardwareFault
+from drivers.base import CommError, DriverError, HardwareFault, PortError
 from drivers.xm430_port import ExclusivePortHandler, open_port
 from drivers.xm430_table import (
     ADDR_GOAL_CURRENT,
@@ -25,6 +29,7 @@ from drivers.xm430_table import (
 )
 
 R = TypeVar("R")
+log = logging.getLogger(__name__)
 
 
 class XM430Bus:
@@ -40,6 +45,7 @@ class XM430Bus:
         self._writer: GroupSyncWrite | None = None
         self.retried = 0  # transactions that needed a retry
         self.comm_errors = 0  # transactions that failed after all retries
+        self.port_errors = 0  # transactions that the port itself failed (PortError)
 
     @property
     def is_open(self) -> bool:
@@ -51,9 +57,13 @@ class XM430Bus:
         self._writer = GroupSyncWrite(self._port, self._ph, ADDR_GOAL_CURRENT, 2)
 
     def close(self) -> None:
-        if self._port is not None:
-            self._port.closePort()
-            self._port = None
+        """Close the port; never raises (a port that is gone cannot be closed any further)."""
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.closePort()
+            except Exception as exc:
+                log.warning("closing servo port %s: %s", self.port_name, exc)
 
     # -- the cycle -------------------------------------------------------------------------
     def sync_read_state(self) -> list[bytes]:
@@ -93,26 +103,46 @@ class XM430Bus:
         last = ""
         for attempt in range(self.retries + 1):
             try:
-                return fn()
+                return self._guarded(what, fn)
             except _Retry as exc:
                 last = str(exc)
             except IndexError as exc:  # dynamixel-sdk on a short packet
                 last = f"short packet on {self.port_name}: {exc}"
             if attempt < self.retries:
                 self.retried += 1
-                self._port.clearPort()
+                self._guarded(what, self._port.clearPort)
         self.comm_errors += 1
         raise CommError(f"{what} failed after {self.retries + 1} attempts: {last}")
 
+    def _guarded(self, what: str, fn: Callable[[], R]) -> R:
+        """`fn()`; an exception that is not the bus's own (a retry, a servo's error) becomes a PortError."""
+        try:
+            return fn()
+        except (_Retry, DriverError):
+            raise
+        except IndexError:
+            self._release()
+            raise
+        except Exception as exc:
+            self._release()
+            self.port_errors += 1
+            raise PortError(f"servo port {self.port_name} failed during {what}: {_kind(exc)}: {exc}") from exc
+
+    def _release(self) -> None:
+        """Clear dynamixel-sdk's busy flag, which an exception inside a transaction leaves set."""
+        if self._port is not None:
+            self._port.is_using = False
+
     def ping(self, dxl_id: int) -> int | None:
         """The servo's model number, or None when it does not answer (one lost reply is retried)."""
+        what = f"ping of servo {dxl_id}"
         for attempt in range(self.retries + 1):
-            model, result, _ = self._ph.ping(self._port, dxl_id)
+            model, result, _ = self._guarded(what, lambda: self._ph.ping(self._port, dxl_id))
             if result == COMM_SUCCESS:
                 return model
             if attempt < self.retries:
                 self.retried += 1
-                self._port.clearPort()
+                self._guarded(what, self._port.clearPort)
         return None
 
     def write(self, dxl_id: int, addr: int, size: int, value: int) -> None:
@@ -164,6 +194,12 @@ class XM430Bus:
 
     def _fail_comm(self, result: int, ids: list[int]) -> NoReturn:
         raise _Retry(f"servo {ids} on {self.port_name}: {self._ph.getTxRxResult(result)}")
+
+
+def _kind(exc: Exception) -> str:
+    """The exception's type as a reader knows it: SerialException, OSError, termios.error."""
+    name, module = type(exc).__qualname__, type(exc).__module__
+    return name if module == "builtins" or module.startswith("serial") else f"{module}.{name}"
 
 
 class _Retry(Exception):

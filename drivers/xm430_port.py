@@ -49,17 +49,33 @@ def open_port(name: str, baudrate: int) -> ExclusivePortHandler:
     port = ExclusivePortHandler(name)
     try:
         opened = port.setBaudRate(baudrate)
-    except (serial.SerialException, OSError) as exc:
-        code = exc.errno
-        if code in (errno.EAGAIN, errno.EWOULDBLOCK):
-            raise PortInUse(
-                f"servo port {name} is in use by another process (it holds the port's lock); stop that one first"
-            ) from exc
-        reason = os.strerror(code) if isinstance(code, int) else str(exc)
-        raise DeviceNotFound(f"cannot open servo port {name}: {reason}") from exc
+    except Exception as exc:  # also termios.error: a port that went away between open and setup
+        _close_quietly(port)
+        raise _open_error(name, exc) from exc
     if not opened:
+        _close_quietly(port)
         raise DeviceNotFound(f"cannot open servo port {name}: unsupported baud rate {baudrate} bit/s")
     return port
+
+
+def _open_error(name: str, exc: Exception) -> DeviceNotFound:
+    """The error of a port that could not be opened: PortInUse when another process holds its lock."""
+    code = getattr(exc, "errno", None)
+    if code in (errno.EAGAIN, errno.EWOULDBLOCK):
+        return PortInUse(
+            f"servo port {name} is in use by another process (it holds the port's lock); stop that one first"
+        )
+    reason = os.strerror(code) if isinstance(code, int) else str(exc)
+    return DeviceNotFound(f"cannot open servo port {name}: {reason}")
+
+
+def _close_quietly(port: PortHandler) -> None:
+    """Release a half-opened port (its file descriptor and lock); a failure here changes nothing."""
+    try:
+        if port.is_open:
+            port.closePort()
+    except Exception as exc:
+        log.debug("closing %s after a failed open: %s", port.port_name, exc)
 
 
 @dataclass(frozen=True)

@@ -6,25 +6,27 @@ dynamixel-sdk opens the pty's path as it would open /dev/ttyUSB0. The server
 process. The servos' control tables (`sim.dxl_servo`) live in shared memory
 (`sim.dxl_shared`); the world side here (`torques`, `sense`, driven by `sim.rig.BusPhysics`)
 runs each servo's controllers and motor (`sim.dxl_motor`) on copies of them. `faults` drops,
-corrupts, truncates or delays replies for tests.
+corrupts, truncates or delays replies for tests. `port` is a stable path (a symlink to the pty,
+as udev's /dev/serial/by-id links are): `unplug` pulls the USB adapter (the pty closes under
+its users and the path goes away) and `replug` brings a new pty back behind the same path.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import pty
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
-import tty
 from pathlib import Path
 
 import numpy as np
 
 from sim.dxl_motor import CENTRE, MotorModel
-from sim.dxl_server import BusServer, raise_priority, set_line_speed
+from sim.dxl_server import BusServer, open_pty, point_link, raise_priority
 from sim.dxl_servo import ServoTwin
 from sim.dxl_shared import PRIORITIES, SENSOR, Faults, SharedBus
 from sim.dxl_table import BAUD_RATES
@@ -64,11 +66,11 @@ class DxlBusTwin:
             servo.reset_ram(eeprom=True)
             servo.set("id", dxl_id)
             servo.set("baud_rate", rates[baudrate])
-        self._master, self._slave = pty.openpty()
-        tty.setraw(self._slave)
-        # A client that never sets a speed (a raw file descriptor) finds the servos' own rate.
-        set_line_speed(self._slave, baudrate)
-        self.port = os.ttyname(self._slave)
+        # The server owns the pty from start() on (it closes and reopens it on unplug and replug).
+        self._master, self._slave = open_pty(baudrate)
+        self._dir = tempfile.mkdtemp(prefix="dxl-twin-")
+        self.port = os.path.join(self._dir, "ttyDXL0")
+        point_link(self.port, self._slave)
         self._physics = threading.Lock()  # the world side: one caller at a time (never the bus lock)
         self._proc: subprocess.Popen | None = None
         self._thread: threading.Thread | None = None
@@ -96,10 +98,10 @@ class DxlBusTwin:
             self._thread = threading.Thread(target=self._serve_here, name="dxl-twin", daemon=True)
             self._thread.start()
         else:
-            args = [self._shared.fd, self._master, self._slave, len(self.servos), os.getpid()]
+            args = [self._shared.fd, self._master, self._slave, len(self.servos), os.getpid(), self._priority]
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "sim.dxl_server", *map(str, args), self._priority],
+                [sys.executable, "-m", "sim.dxl_server", *map(str, args), self.port],
                 pass_fds=(self._shared.fd, self._master, self._slave),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
@@ -113,11 +115,22 @@ class DxlBusTwin:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the servo twin's server on {self.port} did not start in {START_TIMEOUT:.0f} s")
             time.sleep(0.002)
+        if self._proc is not None:  # the server has its own copies: only it may close the pty (unplug)
+            self._close_fds()
+
+    def _close_fds(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._master = self._slave = -1
 
     def _serve_here(self) -> None:
+        master, slave, self._master, self._slave = self._master, self._slave, -1, -1  # the server's now
+        server = BusServer(self._shared, master, slave, self.port)
         self._shared.priority = raise_priority(self._priority)
         self._shared.ready = True
-        BusServer(self._shared, self._master, self._slave).serve()
+        server.serve()
 
     def close(self) -> None:
         self._shared.stop = True
@@ -129,10 +142,32 @@ class DxlBusTwin:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait(timeout=2.0)
-        for fd in (self._master, self._slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        self._master = self._slave = -1
+        self._close_fds()  # never started: the pty is still this object's
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+    # -- the USB adapter -------------------------------------------------------------------
+    def unplug(self, timeout: float = 5.0) -> None:
+        """Pull the adapter: the pty closes under its users (I/O errors) and `port` goes away.
+
+        The servos stay powered: they keep their tables, and their Bus Watchdog stops the arm.
+        """
+        self._link("unplug", "unplugged", timeout)
+
+    def replug(self, timeout: float = 5.0) -> None:
+        """Plug the adapter back: a new pty behind the same `port`."""
+        self._link("replug", "plugged", timeout)
+
+    @property
+    def plugged(self) -> bool:
+        return self._shared.link == "plugged"
+
+    def _link(self, ask: str, done: str, timeout: float) -> None:
+        self._shared.link = ask
+        deadline = time.monotonic() + timeout
+        while self._shared.link != done:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the servo twin's server on {self.port} did not {ask} in {timeout:g} s")
+            time.sleep(0.002)
 
     def servo(self, dxl_id: int) -> ServoTwin:
         """The servo with this ID (KeyError when there is none)."""

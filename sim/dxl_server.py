@@ -5,19 +5,25 @@ runs them on the servos' control tables (`sim.dxl_servo`) in the bus's shared me
 (`sim.dxl_shared`). A servo hears a packet only when the line speed the client set on the pty
 (termios) is its Baud Rate (8), as on a real bus. `DxlBusTwin` runs it in a process of its own
 (`python -m sim.dxl_server`, so the daemon's Python load cannot delay a reply) or in a thread.
+The server owns the pty: unplugging the adapter (`SharedBus.link`) closes it, so that whoever has
+it open gets I/O errors and its path goes away, and plugging it back opens a new one behind the
+same path. The servos stay powered meanwhile: their Bus Watchdog goes on timing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import logging
 import os
+import pty
 import select
 import signal
 import struct
 import sys
 import termios
 import time
+import tty
 from collections.abc import Callable
 
 from sim import dxl_protocol as p
@@ -52,6 +58,24 @@ def set_line_speed(fd: int, bps: int) -> None:
     fcntl.ioctl(fd, TCSETS2, bytes(buf))
 
 
+def open_pty(bps: int) -> tuple[int, int]:
+    """A raw pseudo-terminal at `bps`: (master, slave) file descriptors."""
+    master, slave = pty.openpty()
+    tty.setraw(slave)
+    # A client that never sets a speed (a raw file descriptor) finds the servos' own rate.
+    set_line_speed(slave, bps)
+    return master, slave
+
+
+def point_link(link: str, slave: int) -> None:
+    """Make the stable port path `link` point at the pty `slave` (as udev's /dev/serial/by-id links do)."""
+    tmp = f"{link}.new"
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(tmp)
+    os.symlink(os.ttyname(slave), tmp)
+    os.replace(tmp, link)
+
+
 def raise_priority(kind: str) -> str:
     """Raise the calling thread's scheduling priority; returns what it got ("none" when refused).
 
@@ -75,8 +99,9 @@ def raise_priority(kind: str) -> str:
 class BusServer:
     """Servos on one pseudo-terminal: reads instruction packets and answers them."""
 
-    def __init__(self, shared: SharedBus, master: int, slave: int) -> None:
+    def __init__(self, shared: SharedBus, master: int, slave: int, link: str = "") -> None:
         self.shared = shared
+        self.link = link  # the stable path of the port (a symlink to the pty), "" when none
         self.servos = [ServoTwin(shared.tables[i], shared.sensors[i], shared.lock) for i in range(shared.n_servos)]
         self.faults = Faults(shared)
         self._master, self._slave = master, slave
@@ -102,9 +127,20 @@ class BusServer:
 
     def serve(self, parent: int | None = None) -> None:
         """Answer packets until the stop flag is set (or, in a process of its own, the parent died)."""
+        try:
+            self._serve(parent)
+        finally:
+            self._close_pty()
+
+    def _serve(self, parent: int | None) -> None:
         merged = 0.0
         while not self.shared.stop:
-            ready, _, _ = select.select([self._master], [], [], TICK)
+            self._follow_link()
+            if self._master < 0:  # unplugged: nothing to hear, but the servos' watchdogs go on
+                ready = []
+                time.sleep(TICK)
+            else:
+                ready, _, _ = select.select([self._master], [], [], TICK)
             now = time.monotonic()
             with self.shared.lock:
                 for s in self.servos:
@@ -128,6 +164,32 @@ class BusServer:
                     self._dispatch(packet)
                 except Exception:  # a servo that crashed would be a twin bug: say so, keep serving
                     log.exception("servo twin: packet %s failed", packet)
+
+    # -- the adapter -----------------------------------------------------------------------
+    def _follow_link(self) -> None:
+        """Act on what the owner asked of the adapter: unplug (close the pty) or replug (a new one)."""
+        asked = self.shared.link
+        if asked == "unplug":
+            self._close_pty()
+            if self.link:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.link)
+            self.shared.link = "unplugged"
+        elif asked == "replug":
+            with self.shared.lock:
+                bps = BAUD_RATES.get(self.servos[0].get("baud_rate"), 1_000_000)
+            self._master, self._slave = open_pty(bps)
+            self._parser = p.PacketParser()  # a half packet from before the unplug is gone with the line
+            if self.link:
+                point_link(self.link, self._slave)
+            self.shared.link = "plugged"
+
+    def _close_pty(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._master = self._slave = -1
 
     # -- addressing ------------------------------------------------------------------------
     def _present(self, dxl_id: int) -> ServoTwin | None:
@@ -310,7 +372,7 @@ _READ_REPLIES = (p.READ, *_READS)  # what Status Return Level 1 still answers
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of the server's own process: `python -m sim.dxl_server FD MASTER SLAVE N PARENT PRIORITY`."""
+    """Entry point of the server's own process: `python -m sim.dxl_server FD MASTER SLAVE N PARENT PRIORITY [LINK]`."""
     # Ctrl-C reaches the whole process group: the parent stops this server once it has turned
     # the torque off, so the server must not die first and leave that write unanswered.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -318,7 +380,7 @@ def main(argv: list[str]) -> int:
     shared = SharedBus(fd, n)
     shared.priority = raise_priority(argv[5])
     shared.ready = True
-    BusServer(shared, master, slave).serve(parent=parent)
+    BusServer(shared, master, slave, argv[6] if len(argv) > 6 else "").serve(parent=parent)
     return 0
 
 

@@ -3,7 +3,8 @@
 The pty server (`sim.dxl_server`) may run in a process of its own, so that the daemon's Python
 load cannot delay a reply. Everything both sides touch therefore lives in one memfd mapping:
 
-- a header: stop and ready flags, the packet counter and the injected faults;
+- a header: stop and ready flags, the packet counter, the injected faults and the link state
+  (the USB adapter plugged in or not);
 - per servo, its control table (plus a private area: the realtime-tick origin, the watchdog's
   last packet, the multi-turn offset, a goal-write counter) behind a sequence counter;
 - per servo, a sensor block the world side writes (present state, trajectory, faults found).
@@ -31,6 +32,8 @@ _FAULT_COUNTERS = {"drop": 16, "corrupt": 20, "truncate": 24, "delayed": 28}  # 
 _DELAY, _REMOVED = 32, 40  # f64; 32-byte bitmap of IDs that no longer answer
 _PRIORITY = 72  # u32: the scheduling the server got (an index into PRIORITIES), for the benchmark
 PRIORITIES = ("none", "nice", "fifo")
+_LINK = 76  # u32: the adapter's state, one of LINK_STATES (the owner asks, the server acts and answers)
+LINK_STATES = ("plugged", "unplug", "unplugged", "replug")  # asked: unplug, replug; done: unplugged, plugged
 
 # Private area after each table: realtime-tick origin and last heard packet (f64, monotonic s),
 # multi-turn offset (i32), goal-position writes (u8, wraps), last fault report merged (u8).
@@ -168,6 +171,15 @@ class SharedBus:
     @priority.setter
     def priority(self, value: str) -> None:
         self.set_flag(_PRIORITY, PRIORITIES.index(value))
+
+    @property
+    def link(self) -> str:
+        """The USB adapter: "plugged", "unplugged", or what the owner asked ("unplug", "replug")."""
+        return LINK_STATES[self.flag(_LINK)]
+
+    @link.setter
+    def link(self, value: str) -> None:
+        self.set_flag(_LINK, LINK_STATES.index(value))
 
     @property
     def packets(self) -> int:

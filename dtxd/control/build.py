@@ -8,6 +8,7 @@ with the config's safety limits, staleness and horizon, the same way for every c
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -21,6 +22,8 @@ from dtxd.control.trained import Trained, trained_settings
 from dtxd.dtxnet.checkpoint import Checkpoint
 
 Listener = Callable[[TickRecord, Observation | None], None]
+WATCHDOG_UNIT = 0.020  # s per unit of the servos' Bus Watchdog ([xm430] watchdog)
+WATCHDOG_TICKS = 3  # control periods the Bus Watchdog must span at least: one late tick must not stop the arm
 
 
 @dataclass(frozen=True)
@@ -73,6 +76,8 @@ def build_task(
     listeners: Sequence[Listener] = (),
 ) -> ControlTask:
     """The control task of `policy` on `robot`: the config's horizon, staleness and (unless given) safety layer."""
+    if not clock.lockstep:  # in lockstep no servo is driven: its watchdog does not matter
+        check_watchdog(cfg, policy.trained.rate)
     d = cfg.daemon
     return ControlTask(
         robot,
@@ -86,3 +91,21 @@ def build_task(
         staleness=Staleness(d.stale_joints, d.stale_frame, d.stale_audio),
         listeners=list(listeners),
     )
+
+
+def check_watchdog(cfg: Config, rate: float) -> None:
+    """ValueError unless the Bus Watchdog spans WATCHDOG_TICKS control periods at `rate` Hz.
+
+    A shorter one expires between two ticks: the servos stop themselves at every tick (issue 23:
+    20 ms against a 66 ms tick gave 108 expiries in 115 ticks). The rate is the run's (a
+    checkpoint's), known only here, so the config loader cannot check it.
+    """
+    units = cfg.xm430.watchdog
+    need = WATCHDOG_TICKS / rate
+    if units * WATCHDOG_UNIT < need - 1e-9:
+        least = math.ceil(need / WATCHDOG_UNIT - 1e-9)
+        hint = f"set it to {least} or more" if least <= 127 else "the longest, 127 (2.54 s), is too short for it"
+        raise ValueError(
+            f"[xm430] watchdog = {units} ({units * 20} ms) is shorter than {WATCHDOG_TICKS} control periods"
+            f" at {rate:g} Hz ({1e3 * need:.0f} ms): the servos would stop themselves between ticks; {hint}"
+        )

@@ -81,7 +81,10 @@ class Supervisor:
     """Restarts each driver that fell into ERROR, in a thread of its own; every error and restart is reported.
 
     One policy for every driver and every program (daemon, collect): check every `poll` s, and
-    after a failed restart wait `backoff` s before the next try.
+    after a failed restart wait `backoff` s before the next try, doubling up to `max_backoff`
+    while the restarts keep failing (an unplugged adapter). A restart closes and reopens the
+    driver's device. Whatever a restart or `on_error` raises is reported and retried: the
+    thread itself never dies.
     """
 
     def __init__(
@@ -91,12 +94,20 @@ class Supervisor:
         locks: dict[Driver, threading.Lock] | None = None,
         poll: float = 0.1,
         backoff: float = 2.0,
+        max_backoff: float = 5.0,
     ) -> None:
-        self.drivers, self.on_error, self.poll, self.backoff = drivers, on_error, poll, backoff
+        self.drivers, self.on_error, self.poll = drivers, on_error, poll
+        self.backoff, self.max_backoff = backoff, max(backoff, max_backoff)
         self.locks = locks or {}  # a driver another thread also recovers (the bus: the control thread re-arms it)
         self.restarts = 0
+        self.failed_restarts = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="supervisor", daemon=True)
+
+    @property
+    def alive(self) -> bool:
+        """Whether the supervising thread runs."""
+        return self._thread.is_alive()
 
     def __enter__(self) -> Supervisor:
         self._thread.start()
@@ -108,25 +119,46 @@ class Supervisor:
 
     def _watch(self) -> None:
         retry_at = dict.fromkeys(self.drivers, 0.0)
+        failures = dict.fromkeys(self.drivers, 0)
         while not self._stop.wait(self.poll):
             for d in self.drivers:
                 if d.state is State.ERROR and time.monotonic() >= retry_at[d]:
-                    retry_at[d] = time.monotonic() + (0.0 if self._restart(d) else self.backoff)
+                    failures[d] = 0 if self._restart(d) else failures[d] + 1
+                    retry_at[d] = time.monotonic() + self._delay(failures[d])
+
+    def _delay(self, failures: int) -> float:
+        """Seconds before the next try after `failures` failed restarts in a row."""
+        return 0.0 if failures == 0 else min(self.max_backoff, self.backoff * 2.0 ** (failures - 1))
 
     def _restart(self, driver: Driver) -> bool:
-        with self.locks.get(driver, contextlib.nullcontext()):
-            if driver.state is not State.ERROR:  # recovered meanwhile (a re-armed watchdog)
-                return True
-            return self._restart_locked(driver)
+        """One restart; never raises."""
+        try:
+            with self.locks.get(driver, contextlib.nullcontext()):
+                if driver.state is not State.ERROR:  # recovered meanwhile (a re-armed watchdog)
+                    return True
+                return self._restart_locked(driver)
+        except Exception as exc:  # not one of the driver's own errors: a bug, reported all the same
+            log.exception("%s: restart failed", driver.name)
+            self._report(driver.name, f"restart failed: {type(exc).__name__}: {exc}")
+            self.failed_restarts += 1
+            return False
 
     def _restart_locked(self, driver: Driver) -> bool:
-        self.on_error(driver.name, driver.error or "failed")
+        self._report(driver.name, driver.error or "failed")
         try:
-            driver.configure()
+            driver.configure()  # from ERROR it closes the device first: a port that came back is reopened
             driver.activate()
         except DriverError as exc:
-            self.on_error(driver.name, f"restart failed: {exc}")
+            self._report(driver.name, f"restart failed: {exc}")
+            self.failed_restarts += 1
             return False
         self.restarts += 1
         log.info("%s restarted", driver.name)
         return True
+
+    def _report(self, source: str, error: str) -> None:
+        """`on_error`, whose own failure (a transport down) must not stop the supervision."""
+        try:
+            self.on_error(source, error)
+        except Exception:
+            log.exception("reporting an error of %s failed: %s", source, error)

@@ -157,19 +157,23 @@ class DriverRobot:
                     self.watchdog_expiries += 1
                     bus.rearm()
                     return bus.read(), time.monotonic()
-            except DriverError as exc:
-                if bus.state is not State.ERROR:
-                    bus.fail(str(exc))
-                raise BusFault(str(exc), torque_lost=isinstance(exc, TorqueDisabled)) from exc
+            except Exception as exc:  # a DriverError, or whatever else the bus raised: no reading this tick
+                raise self._fault(bus, exc) from exc
 
     def write(self, u: np.ndarray) -> None:
         bus = self.devices.bus
         try:
             bus.write(u)
-        except DriverError as exc:
-            if bus.state is not State.ERROR:
-                bus.fail(str(exc))
-            raise BusFault(str(exc)) from exc
+        except Exception as exc:
+            raise self._fault(bus, exc) from exc
+
+    @staticmethod
+    def _fault(bus, exc: Exception) -> BusFault:
+        """The bus in ERROR (the supervisor restarts it) and the fault the task sees; nothing else escapes."""
+        reason = str(exc) if isinstance(exc, DriverError) else f"{type(exc).__name__}: {exc}"
+        if bus.state is not State.ERROR:
+            bus.fail(reason)
+        return BusFault(reason, torque_lost=isinstance(exc, TorqueDisabled))
 
 
 class WorldRobot:

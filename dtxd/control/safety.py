@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -25,19 +26,29 @@ class SafetyConfig:
     theta_min: tuple[float, ...] = (-1.2, -1.5)  # rad, soft joint limits
     theta_max: tuple[float, ...] = (0.6, 1.5)  # rad
     push_back: float = 0.1  # N m towards the inside past a soft limit (the collection's du_max)
-    brake_decel: float = 5.0  # rad/s^2 the arm is assumed to stop at, braked at full torque (measured: 30+)
+    brake_decel: float = 5.0  # rad/s^2 the arm is assumed to stop at, braked at full torque (a margin: it stops faster)
     brake_lead: float = 1.0  # control periods before a brake command takes effect
     brake: bool = True  # the velocity-aware brake; collection turns it off to babble as the paper does
     brake_zone: float = 0.3  # rad inside a soft limit: no torque towards it, and the angle moved also brakes
     whip_speed: float = 3.0  # rad/s: while one joint brakes, the others are braked above this speed
     period: float = 1.0 / 15.0  # s, the control period
     safe_torque: float = 0.0  # N m held in safe mode (stale sensors)
+    # rad: the joints' physical range, wider than the soft limits: the hard stops (the twin's are
+    # sim.params.WorldParams' shoulder_range +-1.8 and elbow_range +-2.3 rad, the arm's) plus 0.2
+    # rad for the stops' give. No joint of the arm can read outside it: an angle there is a wrong
+    # [xm430] zero_position, a servo's Homing Offset or an encoder fault, and the task stops the
+    # arm (zero torque, mode error) while any joint reads there.
+    physical_min: tuple[float, ...] = (-2.0, -2.5)
+    physical_max: tuple[float, ...] = (2.0, 2.5)
 
     def __post_init__(self) -> None:
         if not 0 < self.torque_limit <= TORQUE_CEILING:
             raise ValueError(f"torque_limit must be in (0, {TORQUE_CEILING}] N m, got {self.torque_limit}")
         if abs(self.safe_torque) > self.torque_limit:
             raise ValueError(f"safe_torque {self.safe_torque} exceeds torque_limit {self.torque_limit}")
+        lo, hi = self.physical_min, self.physical_max
+        if len(lo) != len(hi) or not all(a < b for a, b in zip(lo, hi, strict=True)):  # also refuses nan
+            raise ValueError(f"physical_min {lo} must be below physical_max {hi}, one angle per joint")
 
     @classmethod
     def of(cls, cfg) -> SafetyConfig:
@@ -53,35 +64,70 @@ class SafetyConfig:
 class EstopLatch:
     """The e-stop, kept in a file so that it survives a crash and a restart; None: memory only.
 
-    An unreadable file counts as engaged: a latch that cannot be read must not release the arm.
+    The flag never says less than is safe, and the file never says more than the flag:
+    - engaging engages in memory at once (the arm stops at the next tick, however slow the disk),
+      then writes the file; if that fails the e-stop stays engaged and OSError is raised, so that
+      the caller says it is not persisted;
+    - clearing writes the file first and clears only once it is on disk; if that fails OSError is
+      raised and the e-stop stays engaged;
+    - a file that cannot be read (unreadable, malformed, or on a path that cannot be looked at,
+      such as one under a regular file) counts as engaged: it must not release the arm.
+    `error` says why the file is not the truth now ('' when it is, or without a file).
     """
 
     def __init__(self, path: Path | None = None) -> None:
         self.path = path
-        self._engaged = False
-        if path is not None and path.exists():
-            try:
-                self._engaged = bool(json.loads(path.read_text())["estop"])
-            except (OSError, ValueError, KeyError, TypeError) as exc:
-                log.error("e-stop file %s is unreadable (%s): holding the e-stop engaged", path, exc)
-                self._engaged = True
+        self.error = ""
+        self._engaged = self._read(path) if path is not None else False
+
+    def _read(self, path: Path) -> bool:
+        try:
+            doc = json.loads(path.read_text())
+        except FileNotFoundError:  # never engaged here: the state directory may not exist yet
+            return False
+        except (OSError, ValueError) as exc:
+            return self._unreadable(path, exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc))
+        if not isinstance(doc, dict) or not isinstance(doc.get("estop"), bool):
+            return self._unreadable(path, 'no "estop": true or false in it')
+        return doc["estop"]
+
+    def _unreadable(self, path: Path, why: str) -> bool:
+        self.error = f"{path} is unreadable: {why}"
+        log.error("e-stop file %s: holding the e-stop engaged", self.error)
+        return True
 
     @property
     def engaged(self) -> bool:
         return self._engaged
 
     def set(self, engaged: bool) -> None:
-        """Engage or clear; the file is written (atomically) before the call returns."""
-        self._engaged = engaged
+        """Engage or clear, as the class says; OSError when the file could not be written."""
+        if engaged:
+            self._engaged = True
         if self.path is None:
+            self._engaged = engaged
             return
+        try:
+            self._write(engaged)
+        except OSError as exc:
+            self.error = f"{self.path}: {exc.strerror or exc}"
+            raise
+        self._engaged, self.error = engaged, ""
+
+    def _write(self, engaged: bool) -> None:
+        """The file, atomically: a temporary beside it, synced, then renamed over it."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
-        with tmp.open("w") as f:
-            json.dump({"estop": engaged, "time": time.time()}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        try:
+            with tmp.open("w") as f:
+                json.dump({"estop": engaged, "time": time.time()}, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+        except OSError:
+            with contextlib.suppress(OSError):
+                tmp.unlink(missing_ok=True)
+            raise
 
 
 class Safety:
@@ -153,6 +199,21 @@ class Safety:
         c, omega = self.config, velocity
         stop = angle + omega * c.brake_lead * c.period + omega * np.abs(omega) / (2 * c.brake_decel)
         return np.where((stop > hi) & (omega > 0), 1, 0) - np.where((stop < lo) & (omega < 0), 1, 0)
+
+    def outside_range(self, angle: np.ndarray) -> tuple[int, ...]:
+        """The joints (from 0) whose measured angle is outside their physical range: not the arm's."""
+        c = self.config
+        # Not strict: a joint beyond the configured ranges (a third servo on the bus) has none to check.
+        limits = zip(np.asarray(angle, dtype=float), c.physical_min, c.physical_max, strict=False)
+        return tuple(i for i, (a, lo, hi) in enumerate(limits) if not lo <= a <= hi)  # nan is outside too
+
+    def describe_range(self, angle: np.ndarray, joints: tuple[int, ...]) -> str:
+        """The `joints` outside their physical range, with what they read."""
+        c = self.config
+        return "; ".join(
+            f"joint {i + 1} reads {float(angle[i]):.2f} rad, outside [{c.physical_min[i]:g}, {c.physical_max[i]:g}]"
+            for i in joints
+        )
 
     def safe_command(self, motors: int) -> np.ndarray:
         """What safe mode holds: the configured torque (zero by default)."""

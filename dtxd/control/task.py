@@ -30,6 +30,7 @@ from dtxd.dtxnet.control import ControlStep, NonFiniteError
 from dtxd.perception.task import onsets
 
 log = logging.getLogger(__name__)
+RANGE_HINT = " (a wrong [xm430] zero_position, a servo's Homing Offset or an encoder fault)"
 
 
 class Controller(Protocol):
@@ -162,6 +163,9 @@ class ControlTask:
         self._model_error = ""
         self._o, self._hit = 0.0, False  # o of the tick before, for its onsets
         self._joints_before: tuple[np.ndarray, float] | None = None  # angles and read time, for the brake
+        self._range_error = ""  # why this tick's angles are outside the physical range, '' when inside
+        self._range_joints: tuple[int, ...] = ()  # the joints outside it, and its wording for them
+        self._range_reason = ""
 
     def run(self, ticks: int | None = None, stop: threading.Event | None = None) -> None:
         """Tick until `ticks` have run or `stop` is set."""
@@ -217,9 +221,16 @@ class ControlTask:
             return hold
         self.counters.worst_excursion_rad = max(self.counters.worst_excursion_rad, self._excursion(obs))
         stale = self.staleness.judge(obs)
+        self._range_error = self._range_fault(obs.angle)
         if self.safety.estopped:
             self._set_mode("estop", "e-stop engaged: torque off until cleared")
             u = hold
+        elif self._range_error:  # not the arm's angles: every limit would push on a wrong reading
+            self._set_mode(
+                "error", f"joint angle out of its physical range, torque off: {self._range_error}{RANGE_HINT}"
+            )
+            self.counters.error_ticks += 1
+            u = np.zeros(motors)
         elif stale:  # the servo data still brakes a fast arm, unless it is what went stale
             self._set_mode("safe", stale)
             self.counters.safe_ticks += 1
@@ -239,6 +250,16 @@ class ControlTask:
         self._applied = u
         return u
 
+    def _range_fault(self, angle: np.ndarray) -> str:
+        """Why the angles are outside the physical range ('' inside), worded once while the same joints stay out.
+
+        A reason that changed with every reading would log a mode change every tick.
+        """
+        joints = self.safety.outside_range(angle)
+        if joints != self._range_joints:
+            self._range_joints, self._range_reason = joints, self.safety.describe_range(angle, joints)
+        return self._range_reason
+
     def _update(self, obs: Observation | None, horizon: np.ndarray, u: np.ndarray) -> ControlStep | None:
         """Plan the next period; nothing outside run (or a model fault, which retries every tick)."""
         self._model_error = ""
@@ -246,7 +267,7 @@ class ControlTask:
         self._hit, self._o = onsets([o], before=self._o).size > 0, o
         self.counters.hits += self._hit
         can_plan = obs is not None and (obs.mask is not None or not self.controller.needs_image)
-        if self.mode in ("run", "error") and can_plan and not self.safety.estopped:
+        if self.mode in ("run", "error") and can_plan and not self.safety.estopped and not self._range_error:
             try:
                 result = self.controller.step(obs, horizon, u)
             except NonFiniteError as exc:
