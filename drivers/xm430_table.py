@@ -7,6 +7,7 @@ they are written here and not shared with the servo twin, so that each checks th
 from __future__ import annotations
 
 MODEL_XM430_W210 = 1030
+ADDR_ID, ADDR_BAUD_RATE, ADDR_DRIVE_MODE, ADDR_HOMING_OFFSET = 7, 8, 10, 20  # EEPROM (bring-up)
 ADDR_RETURN_DELAY, ADDR_OPERATING_MODE, ADDR_TORQUE_ENABLE = 9, 11, 64
 ADDR_HARDWARE_ERROR, ADDR_BUS_WATCHDOG, ADDR_GOAL_CURRENT = 70, 98, 102
 ADDR_REALTIME_TICK, ADDR_PRESENT_CURRENT, ADDR_PRESENT_VELOCITY, ADDR_PRESENT_POSITION = 120, 126, 128, 132
@@ -21,6 +22,27 @@ OFFSET_TICK, OFFSET_CURRENT = ADDR_REALTIME_TICK - ADDR_STATE, ADDR_PRESENT_CURR
 OFFSET_VELOCITY, OFFSET_POSITION = ADDR_PRESENT_VELOCITY - ADDR_STATE, ADDR_PRESENT_POSITION - ADDR_STATE
 WATCHDOG_EXPIRED = 0xFF
 MODE_CURRENT = 0
+OPERATING_MODES = {
+    0: "current",
+    1: "velocity",
+    3: "position",
+    4: "extended position",
+    5: "current-based position",
+    16: "PWM",
+}
+DRIVE_MODE_NORMAL = 0  # bit 0 reverse, bit 2 time-based profile, bit 3 torque on by goal update: all off
+# Baud Rate (8): the value to write for each rate, bit/s.
+BAUD_RATE_VALUES = {
+    9_600: 0,
+    57_600: 1,
+    115_200: 2,
+    1_000_000: 3,
+    2_000_000: 4,
+    3_000_000: 5,
+    4_000_000: 6,
+    4_500_000: 7,
+}
+PULSES_PER_REV = 4096  # Present Position units per turn
 ALERT_BIT = 0x80
 HARDWARE_ERRORS = {
     0: "input voltage error",

@@ -6,9 +6,15 @@ dynamixel-sdk opens the pty's path as it would open /dev/ttyUSB0. The server
 process. The servos' control tables (`sim.dxl_servo`) live in shared memory
 (`sim.dxl_shared`); the world side here (`torques`, `sense`, driven by `sim.rig.BusPhysics`)
 runs each servo's controllers and motor (`sim.dxl_motor`) on copies of them. `faults` drops,
-corrupts, truncates or delays replies for tests. `port` is a stable path (a symlink to the pty,
-as udev's /dev/serial/by-id links are): `unplug` pulls the USB adapter (the pty closes under
-its users and the path goes away) and `replug` brings a new pty back behind the same path.
+corrupts, truncates or delays replies for tests, and `hardware_errors` starts servos with a
+hardware error latched (an overload from before: only a REBOOT clears it). `port` is a stable
+path (a symlink to the pty, as udev's /dev/serial/by-id links are): `unplug` pulls the USB
+adapter (the pty closes under its users and the path goes away) and `replug` brings a new pty
+back behind the same path.
+
+The EEPROM area of a control table (ID, Baud Rate, Operating Mode, Return Delay Time, Drive
+Mode, Homing Offset) is kept across a REBOOT, which resets the RAM area only, and a servo answers
+at a new ID or baud rate from the packet after the write on (`dtxd servo setup` relies on both).
 """
 
 from __future__ import annotations
@@ -47,8 +53,13 @@ class DxlBusTwin:
         baudrate: int = DEFAULT_BAUDRATE,
         serve: str = "process",
         priority: str = "auto",
+        hardware_errors: dict[int, int] | None = None,
     ) -> None:
         check_ids(ids)
+        hardware_errors = dict(hardware_errors or {})
+        bad = {i: b for i, b in hardware_errors.items() if i not in ids or not 1 <= b <= 0xFF}
+        if bad:
+            raise ValueError(f"hardware_errors must map servo IDs of {ids} to Hardware Error Status bits, got {bad}")
         rates = {bps: index for index, bps in BAUD_RATES.items()}
         if baudrate not in rates:
             raise ValueError(f"baud rate must be one of {', '.join(map(str, rates))} bit/s, got {baudrate}")
@@ -66,6 +77,8 @@ class DxlBusTwin:
             servo.reset_ram(eeprom=True)
             servo.set("id", dxl_id)
             servo.set("baud_rate", rates[baudrate])
+            if dxl_id in hardware_errors:  # powered up with the error latched: torque off until a REBOOT
+                servo.raise_hardware_error(hardware_errors[dxl_id])
         # The server owns the pty from start() on (it closes and reopens it on unplug and replug).
         self._master, self._slave = open_pty(baudrate)
         self._dir = tempfile.mkdtemp(prefix="dxl-twin-")
