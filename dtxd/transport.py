@@ -32,14 +32,15 @@ class ZenohConfigError(BridgeError, ValueError):
     """A Zenoh config file, or a file it names, that is missing, unreadable or malformed."""
 
 
-def one_line(exc: BaseException) -> str:
-    """A Zenoh error in one line: without the Rust source locations, a JSON5 error as line and column."""
-    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc))
+def one_line(exc: BaseException | str) -> str:
+    """A Zenoh error (or its text) in one line: without the Rust source locations
+    (`... at /root/.cargo/.../orchestrator.rs:447.`), a JSON5 error as line and column."""
+    text = re.sub(r"\s*\bat \S+\.rs:\d+(:\d+)?\.?", "", str(exc))
     if m := re.search(r'msg: "(.*?)", location: Some\(Location \{ line: (\d+), column: (\d+)', text):
         return f"line {m[2]}, column {m[3]}: {m[1]}"
     if (m := re.search(r"-->\s*(\d+):(\d+)", text)) and (msg := re.search(r"=\s*(.+)", text)):
         return f"line {m[1]}, column {m[2]}: {msg[1].strip()}"
-    return " ".join(text.split()) or type(exc).__name__
+    return " ".join(text.split()) or (type(exc).__name__ if isinstance(exc, BaseException) else "")
 
 
 def _load(path: str) -> zenoh.Config:

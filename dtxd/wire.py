@@ -14,9 +14,10 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -28,14 +29,22 @@ MAX_HITS = 64  # hits in one cmd/target payload
 MAX_AHEAD = 3600.0  # s: the farthest future a hit may be scheduled
 MAX_DEPTH = 8  # nested objects and arrays in one payload; {"hits": [{...}]} is 3
 PATTERNS = ("constant", "random", "off")
+MAX_SEED = 2**64 - 1  # the random pattern's seed (numpy takes any integer; a bound keeps replies short)
+SENDER = re.compile(r"[A-Za-z0-9_.:@-]{1,64}")  # a client's id: "sender" in cmd/target and cmd/clear
+SHOWN = 40  # characters of a refused value quoted in an error
 
 
 @dataclass(frozen=True, order=True)
 class Target:
-    """One hit asked for: when (host monotonic s) and how loud (task state o)."""
+    """One hit asked for: when (host monotonic s) and how loud (task state o).
+
+    `sender` is the id the client gave in its command ("" when none): `cmd/clear` removes one
+    sender's hits by it. It takes no part in the order or in equality.
+    """
 
     time: float
     volume: float
+    sender: str = field(default="", compare=False)
 
 
 class CommandError(ValueError):
@@ -53,26 +62,34 @@ class EstopCommand:
     engage: bool
 
 
+@dataclass(frozen=True)
+class ClearCommand:
+    sender: str | None  # None: every client's hits
+
+
+def _show(value: object) -> str:
+    """A refused value for an error message: its repr, cut short (a 400-digit integer is not quoted whole)."""
+    text = repr(value)
+    return text if len(text) <= SHOWN else f"{text[:SHOWN]}... ({len(text)} characters)"
+
+
+STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)  # a JSON string, escapes and all
+OPEN, CLOSE = np.zeros(256, np.int8), np.zeros(256, np.int8)
+OPEN[[0x5B, 0x7B]] = 1  # [ {
+CLOSE[[0x5D, 0x7D]] = 1  # ] }
+
+
 def _depth(payload: bytes) -> int:
-    """How deep objects and arrays nest in the payload, brackets inside strings not counted."""
-    depth = deepest = 0
-    in_string = escaped = False
-    for byte in payload:  # UTF-8 never has these ASCII bytes inside a multi-byte character
-        if in_string:
-            if escaped:
-                escaped = False
-            elif byte == 0x5C:  # backslash
-                escaped = True
-            elif byte == 0x22:  # "
-                in_string = False
-        elif byte == 0x22:
-            in_string = True
-        elif byte in (0x5B, 0x7B):  # [ {
-            depth += 1
-            deepest = max(deepest, depth)
-        elif byte in (0x5D, 0x7D):  # ] }
-            depth -= 1
-    return deepest
+    """How deep objects and arrays nest in the payload, brackets inside strings not counted.
+
+    In C, not byte by byte in Python: a flood of 4 KB payloads must cost the daemon little.
+    UTF-8 never has these ASCII bytes inside a multi-byte character.
+    """
+    outside = STRING.sub(b"", payload)
+    quote = outside.find(b'"')  # an unterminated string runs to the end
+    codes = np.frombuffer(outside if quote < 0 else outside[:quote], np.uint8)
+    steps = OPEN[codes].astype(np.int32) - CLOSE[codes]
+    return int(max(0, np.cumsum(steps).max(initial=0)))
 
 
 def _decode(payload: bytes) -> dict:
@@ -89,24 +106,41 @@ def _decode(payload: bytes) -> dict:
         raise CommandError(f"payload nests too deeply: at most {MAX_DEPTH} levels of objects and arrays") from None
     if not isinstance(doc, dict):
         raise CommandError("payload must be a JSON object")
-    if doc.get("v") != SCHEMA:
-        raise CommandError(f'payload needs "v": {SCHEMA}, got {doc.get("v")!r}')
+    v = doc.get("v")
+    if type(v) is not int or v != SCHEMA:  # JSON true is Python's True == 1, and 1.0 == 1: neither is schema 1
+        raise CommandError(f'payload needs "v": {SCHEMA} (an integer), got {_show(v)}')
     return doc
 
 
 def _number(doc: dict, key: str, lo: float, hi: float) -> float:
     value = doc.get(key)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise CommandError(f"{key!r} must be a finite number, got {value!r}")
-    if not lo <= value <= hi:
-        raise CommandError(f"{key!r} must be in [{lo}, {hi}], got {value}")
-    return float(value)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise CommandError(f"{key!r} must be a finite number, got {_show(value)}")
+    try:
+        number = float(value)  # a JSON integer has any number of digits: past 1e308 it is no float
+    except OverflowError:
+        raise CommandError(f"{key!r} must be a finite number, got an integer of {len(str(value))} digits") from None
+    if not math.isfinite(number):
+        raise CommandError(f"{key!r} must be a finite number, got {_show(value)}")
+    if not lo <= number <= hi:
+        raise CommandError(f"{key!r} must be in [{lo}, {hi}], got {_show(value)}")
+    return number
 
 
-def _hit(doc: dict, now_mono: float, now_wall: float) -> Target:
-    unknown = set(doc) - {"v", "volume", "in", "at"}
+def _sender(doc: dict) -> str | None:
+    """The optional "sender" of a command: None when not given."""
+    if "sender" not in doc:
+        return None
+    sender = doc["sender"]
+    if not isinstance(sender, str) or not SENDER.fullmatch(sender):
+        raise CommandError(f'"sender" must be 1-64 of A-Z a-z 0-9 _ . : @ -, got {_show(sender)}')
+    return sender
+
+
+def _hit(doc: dict, now_mono: float, now_wall: float, sender: str) -> Target:
+    unknown = set(doc) - {"v", "volume", "in", "at", "sender"}
     if unknown:
-        raise CommandError(f"unknown field(s) {sorted(unknown)}; a hit has volume and in or at")
+        raise CommandError(f"unknown field(s) {_show(sorted(unknown))}; a hit has volume and in or at")
     volume = _number(doc, "volume", 0.0, MAX_VOLUME)
     if ("in" in doc) == ("at" in doc):
         raise CommandError('give exactly one of "in" (s from now) or "at" (UNIX time, s)')
@@ -119,28 +153,34 @@ def _hit(doc: dict, now_mono: float, now_wall: float) -> Target:
             raise CommandError(f'"at" {at:.3f} is {-ahead:.3f} s in the past')
         if ahead > MAX_AHEAD:
             raise CommandError(f'"at" is more than {MAX_AHEAD:.0f} s ahead')
-    return Target(now_mono + ahead, volume)
+    return Target(now_mono + ahead, volume, sender)
 
 
 def parse_target(payload: bytes, now_mono: float | None = None, now_wall: float | None = None) -> list[Target]:
-    """cmd/target: {"v":1, "volume":V, "in":S} or "at":UNIX, or {"v":1, "hits":[...]}."""
+    """cmd/target: {"v":1, "volume":V, "in":S} or "at":UNIX, or {"v":1, "hits":[...]}.
+
+    Either form may carry "sender": the client's id (1-64 of A-Z a-z 0-9 _ . : @ -), which the
+    hits keep, so that `cmd/clear` with that sender removes them and no one else's. Zenoh tells
+    the daemon nothing of who sent a sample, so the id is the client's to choose and to send.
+    """
     doc = _decode(payload)
     now_mono = time.monotonic() if now_mono is None else now_mono
     now_wall = time.time() if now_wall is None else now_wall
+    sender = _sender(doc) or ""
     if "hits" in doc:
         hits = doc["hits"]
-        if set(doc) != {"v", "hits"} or not isinstance(hits, list) or not hits:
-            raise CommandError('"hits" must be a non-empty list of {"volume", "in" | "at"}, alone with "v"')
+        if set(doc) - {"sender"} != {"v", "hits"} or not isinstance(hits, list) or not hits:
+            raise CommandError('"hits" must be a non-empty list of {"volume", "in" | "at"}, beside "v" and "sender"')
         if len(hits) > MAX_HITS:
             raise CommandError(f"{len(hits)} hits in one command; at most {MAX_HITS}")
         for i, h in enumerate(hits):
-            if not isinstance(h, dict):
-                raise CommandError(f"hits[{i}] must be an object")
+            if not isinstance(h, dict) or "sender" in h:
+                raise CommandError(f'hits[{i}] must be an object of "volume", "in" | "at"')
         try:
-            return [_hit(h, now_mono, now_wall) for h in hits]
+            return [_hit(h, now_mono, now_wall, sender) for h in hits]
         except CommandError as exc:
             raise CommandError(f"hits: {exc}") from None
-    return [_hit(doc, now_mono, now_wall)]
+    return [_hit(doc, now_mono, now_wall, sender)]
 
 
 def parse_pattern(payload: bytes) -> PatternCommand:
@@ -148,10 +188,10 @@ def parse_pattern(payload: bytes) -> PatternCommand:
     doc = _decode(payload)
     name = doc.get("pattern")
     if name not in PATTERNS:
-        raise CommandError(f'"pattern" must be one of {", ".join(PATTERNS)}, got {name!r}')
+        raise CommandError(f'"pattern" must be one of {", ".join(PATTERNS)}, got {_show(name)}')
     seed = doc.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise CommandError(f'"seed" must be a non-negative integer, got {seed!r}')
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise CommandError(f'"seed" must be an integer in [0, 2**64 - 1], got {_show(seed)}')
     return PatternCommand(name, seed)
 
 
@@ -160,8 +200,20 @@ def parse_estop(payload: bytes) -> EstopCommand:
     doc = _decode(payload)
     engage = doc.get("estop")
     if not isinstance(engage, bool):
-        raise CommandError(f'"estop" must be true or false, got {engage!r}')
+        raise CommandError(f'"estop" must be true or false, got {_show(engage)}')
     return EstopCommand(engage)
+
+
+def parse_clear(payload: bytes) -> ClearCommand:
+    """cmd/clear: {"v":1} removes every client's future hits, {"v":1, "sender": ID} one sender's.
+
+    The built-in pattern's hits stay (`cmd/pattern off` stops those).
+    """
+    doc = _decode(payload)
+    unknown = set(doc) - {"v", "sender"}
+    if unknown:
+        raise CommandError(f'unknown field(s) {_show(sorted(unknown))}; cmd/clear takes "sender" or nothing')
+    return ClearCommand(_sender(doc))
 
 
 # -- telemetry documents and JSON encoding ---------------------------------------------

@@ -16,7 +16,7 @@ from collections import deque
 import zenoh
 
 from dtxd.config import ZenohConfig
-from dtxd.transport import BridgeError, session_config
+from dtxd.transport import BridgeError, one_line, session_config
 from dtxd.wire import dumps
 
 TIMEOUT = 3.0  # s to wait for the daemon's reply
@@ -36,7 +36,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         raise ClientError(str(exc)) from None
     except zenoh.ZError as exc:
         where = ", ".join(cfg.connect or cfg.listen)
-        raise ClientError(f"cannot reach a dtxd daemon at {where}: {exc}") from None
+        raise ClientError(f"cannot reach a dtxd daemon at {where}: {one_line(exc)}") from None
 
 
 def find_robot(session: zenoh.Session, robot: str | None) -> str:
@@ -56,11 +56,26 @@ def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> 
     with open_session(cfg) as s:
         robot = find_robot(s, robot)
         payload = dumps(doc) if doc is not None else None
-        for reply in s.get(f"dtxd/{robot}/{key}", payload=payload, timeout=TIMEOUT):
+        try:
+            replies = list(s.get(f"dtxd/{robot}/{key}", payload=payload, timeout=TIMEOUT))
+        except zenoh.ZError as exc:  # a robot id that is no key expression, say
+            raise ClientError(f"cannot ask dtxd/{robot}/{key}: {one_line(exc)}") from None
+        for reply in replies:
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
-            raise ClientError(json.loads(reply.err.payload.to_bytes()).get("error", "refused"))
+            raise ClientError(_refusal(reply.err.payload.to_bytes()))
     raise ClientError(f"no reply from dtxd/{robot}/{key} within {TIMEOUT} s")
+
+
+def _refusal(payload: bytes) -> str:
+    """The one line of an error reply: the daemon's "error", or Zenoh's own text without its Rust source paths."""
+    try:
+        doc = json.loads(payload)
+    except ValueError:
+        doc = None
+    if isinstance(doc, dict) and isinstance(doc.get("error"), str):
+        return doc["error"]
+    return one_line(payload.decode("utf-8", "replace")) or "refused"
 
 
 class Presence:

@@ -64,7 +64,7 @@ class SafetyConfig:
 class EstopLatch:
     """The e-stop, kept in a file so that it survives a crash and a restart; None: memory only.
 
-    The flag never says less than is safe, and the file never says more than the flag:
+    The arm is never released in memory before the file says so (issue 23, item 1):
     - engaging engages in memory at once (the arm stops at the next tick, however slow the disk),
       then writes the file; if that fails the e-stop stays engaged and OSError is raised, so that
       the caller says it is not persisted;

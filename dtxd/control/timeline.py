@@ -41,7 +41,8 @@ class Timeline:
             if len(targets) > free:
                 raise TimelineFull(
                     f"the schedule is full: {len(self._asked)} hits pending, room for {free}, "
-                    f"{len(targets)} asked; nothing of this command was scheduled"
+                    f"{len(targets)} asked; nothing of this command was scheduled "
+                    "(cmd/clear, `dtxd target --clear`, removes what is pending)"
                 )
             for t in targets:
                 bisect.insort(self._asked, t)
@@ -56,10 +57,27 @@ class Timeline:
             self._asked.clear()
             self._generated.clear()
 
+    def clear_asked(self, after: float, sender: str | None = None) -> int:
+        """Remove the clients' hits at or after `after` (only `sender`'s if given); the pattern's stay.
+
+        How many went. Those before `after` are history, forgotten a second after their time.
+        """
+        with self._lock:
+            i = _first(self._asked, after)
+            future = self._asked[i:]
+            kept = [] if sender is None else [t for t in future if t.sender != sender]
+            self._asked = self._asked[:i] + kept  # still in time order
+            return len(future) - len(kept)
+
     def pending(self, after: float) -> list[Target]:
         """Hits at or after `after`, in time order."""
         with self._lock:
             return sorted(t for ts in (self._asked, self._generated) for t in ts[_first(ts, after) :])
+
+    def count_pending(self, after: float) -> int:
+        """len(pending(after)) without the list: the status document asks for it at every query."""
+        with self._lock:
+            return sum(len(ts) - _first(ts, after) for ts in (self._asked, self._generated))
 
     def horizon(self, now: float, period: float, steps: int) -> np.ndarray:
         """o_target for the ticks now + i * period, i = 1..steps (0 where nothing is asked)."""

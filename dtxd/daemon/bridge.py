@@ -4,67 +4,171 @@ Keys (payloads are strict JSON with "v": 1, documented in the README):
     state, control, event/hit, error       published
     view/camera, view/dtxnet               published for `dtxd view` (low priority, dropped under congestion)
     status                                 queryable
-    cmd/target, cmd/pattern, cmd/estop     subscriber (put) and queryable (get, with a reply)
+    cmd/target, cmd/pattern, cmd/estop,    subscriber (put) and queryable (get, with a reply)
+    cmd/clear
     alive                                  liveliness token
 
-Zenoh calls its callbacks on its own threads; they only hand the sample or query to the
-asyncio loop, which validates, acts and replies. A bad command never raises out of here, and
-a flood of them is logged as one line per key and second, with a count of the rest.
+Zenoh calls its callbacks on its own threads; they only put the sample or query in a bounded
+queue (`Intake`), which the asyncio loop drains at a bounded rate, validating, acting and
+replying. So a flood of commands costs the control and bus threads a bounded share of the CPU
+(issue 23, item 4): what does not fit is dropped at once, counted (`dropped`, the status
+document's `commands_dropped`), summed up in one log line and one `error` message per key and
+second, and a dropped `get` is answered "busy". The e-stop has a lane of its own, drained
+first, so a flood on the other keys cannot delay it. A bad command never raises out of here,
+and a flood of them is logged as one line per key and second, with a count of the rest.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
+import contextlib
 import logging
-import math
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import zenoh
 
 from dtxd.config import ZenohConfig
+from dtxd.daemon.logs import LOG_EVERY, Throttle
 from dtxd.transport import BridgeError, one_line, session_config
 from dtxd.wire import CommandError, dumps
 
 log = logging.getLogger(__name__)
-COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop")
+COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop", "cmd/clear")
 TELEMETRY = ("state", "control", "event/hit", "error")
 VIEW = {"view/camera": zenoh.Encoding.IMAGE_JPEG, "view/dtxnet": zenoh.Encoding.APPLICATION_JSON}
-LOG_EVERY = 1.0  # s: at most one log line per key and kind of trouble in this long
+URGENT = frozenset({"cmd/estop"})  # the keys of the e-stop's own lane
+BATCH = 32  # commands handled in one turn of the loop, before other callbacks get theirs
 
 
-class _Throttle:
-    """At most one log line per key and `every` s: the caller logs the first; the rest are counted
-    and summed up in one line when that time is over ("dropped 4,999 more bad puts on ...")."""
+@dataclass(frozen=True)
+class Lane:
+    """One queue from Zenoh's threads to the loop: how many may wait, and how many a second are handled.
 
-    def __init__(self, loop: asyncio.AbstractEventLoop, summary: str, every: float = LOG_EVERY) -> None:
-        self._loop, self._summary, self._every = loop, summary, every
-        self._last: dict[str, float] = {}  # key -> when its last line was logged
-        self._held: dict[str, list] = {}  # key -> [count, the last message, since, timer]
+    A token bucket: `burst` at once, `rate` a second sustained. Measured on the twin (issue 23),
+    a bad put costs the loop tens of us and a status query about 70 us: 250 a second is a few per
+    cent of one core, while no client of the daemon needs more than tens. Unbounded, 3000 bad
+    puts a second cost 6 overruns and a bus error tick in 10 s; bounded, none.
+    """
 
-    def allow(self, key: str, message: str) -> bool:
-        """True: log this one now. False: it was counted, for the summary line."""
-        now = time.monotonic()
-        held = self._held.get(key)
-        if held is None and now - self._last.get(key, -math.inf) >= self._every:
-            self._last[key] = now
-            return True
-        if held is None:
-            timer = self._loop.call_later(self._last[key] + self._every - now, self.flush, key)
-            held = self._held[key] = [0, "", self._last[key], timer]
-        held[0] += 1
-        held[1] = message if len(message) <= 200 else message[:200] + "..."
-        return False
+    queue: int
+    rate: float
+    burst: int
 
-    def flush(self, key: str | None = None) -> None:
-        """Log the summary of `key` (or of every key) now."""
-        for k in [key] if key is not None else list(self._held):
-            if k not in self._held:
-                continue
-            count, message, since, timer = self._held.pop(k)
-            timer.cancel()
-            now = self._last[k] = time.monotonic()
-            log.warning(self._summary.format(n=count, key=k, s=now - since, last=message))
+
+NORMAL = Lane(queue=512, rate=250.0, burst=64)  # targets, pattern, clear and status
+ESTOP = Lane(queue=64, rate=50.0, burst=16)  # no operator presses the e-stop 50 times a second
+
+
+class _Queue:
+    """A lane's items and its token bucket; changed under the intake's lock only."""
+
+    def __init__(self, lane: Lane) -> None:
+        self.lane, self.items = lane, collections.deque()
+        self.tokens, self.stamp = float(lane.burst), time.monotonic()
+
+    def take(self, now: float, most: int) -> int:
+        """How many items may be handled now (at most `most`); their tokens are spent."""
+        self.tokens = min(float(self.lane.burst), self.tokens + (now - self.stamp) * self.lane.rate)
+        self.stamp = now
+        n = min(len(self.items), int(self.tokens), most)
+        self.tokens -= n
+        return n
+
+    def wait(self) -> float:
+        """Seconds until the next item may be handled."""
+        return max(0.0, (1.0 - self.tokens) / self.lane.rate)
+
+
+class Intake:
+    """Zenoh's callback threads in, the event loop out: bounded queues, drained at a bounded rate.
+
+    `offer` (any thread) queues or drops; `handle(name, payload, query)` runs on the loop for each
+    item queued, in order within a lane, the e-stop's lane first.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, handle: Callable, normal: Lane, estop: Lane) -> None:
+        self._loop, self._handle = loop, handle
+        self._lock = threading.Lock()
+        self._queues = (_Queue(estop), _Queue(normal))  # drained in this order
+        self._armed = False  # a drain is scheduled on the loop
+        self._timer: asyncio.TimerHandle | None = None  # the drain waiting for tokens (the loop's only)
+        self._closed = False
+        self.dropped = 0
+        self._drops: collections.Counter[str] = collections.Counter()  # by key, since the last report
+        self._reporting = False  # a drop report is scheduled
+        self.on_drops: Callable[[dict[str, int]], None] | None = None  # on the loop, once a second at most
+
+    def offer(self, name: str, payload: Callable[[], bytes], query: zenoh.Query | None) -> bool:
+        """Queue one command (on a Zenoh thread); False when it was dropped.
+
+        `payload` gives its bytes, asked for only when it is queued: a dropped one costs no copy.
+        """
+        q = self._queues[0 if name in URGENT else 1]
+        with self._lock:
+            if self._closed:
+                return False
+            full = len(q.items) >= q.lane.queue
+            if full:
+                self.dropped += 1
+                self._drops[name] += 1
+                wake, report, self._reporting = False, not self._reporting, True
+            else:
+                q.items.append((name, payload(), query))
+                # An e-stop wakes the loop even while a drain waits for the other lane's tokens.
+                wake, report = not self._armed or name in URGENT, False
+                self._armed = True
+        if wake:
+            self._soon(self._drain)
+        if report:
+            self._soon(self._loop.call_later, LOG_EVERY, self._report)
+        return not full
+
+    @property
+    def waiting(self) -> int:
+        """Commands queued, not yet handled."""
+        with self._lock:
+            return sum(len(q.items) for q in self._queues)
+
+    def _soon(self, fn: Callable, *args) -> None:
+        with contextlib.suppress(RuntimeError):  # a closed loop: the daemon is going, and the command with it
+            self._loop.call_soon_threadsafe(fn, *args)
+
+    def _drain(self) -> None:
+        """Handle what the buckets allow now (on the loop), and come back for the rest: one timer at most."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        now, batch = time.monotonic(), []
+        with self._lock:
+            for q in self._queues:
+                batch += [q.items.popleft() for _ in range(q.take(now, BATCH - len(batch)))]
+            waiting = [q for q in self._queues if q.items]
+            again = self._armed = bool(waiting) and not self._closed
+            delay = min((0.0 if len(batch) == BATCH else q.wait() for q in waiting), default=0.0)
+        for item in batch:
+            self._handle(*item)
+        if again:
+            self._timer = self._loop.call_later(delay, self._drain)
+
+    def _report(self) -> None:
+        with self._lock:
+            drops, self._drops, self._reporting = dict(self._drops), collections.Counter(), False
+        if drops and self.on_drops is not None:
+            self.on_drops(drops)
+
+    def close(self) -> list[zenoh.Query]:
+        """Take no more; the queries still waiting, for the caller to drop."""
+        with self._lock:
+            self._closed = True
+            left = [query for q in self._queues for _, _, query in q.items if query is not None]
+            for q in self._queues:
+                q.items.clear()
+        self._report()
+        return left
 
 
 class Bridge:
@@ -77,6 +181,8 @@ class Bridge:
         loop: asyncio.AbstractEventLoop,
         handlers: dict[str, Callable[[bytes], dict]],
         status: Callable[[], dict],
+        normal: Lane = NORMAL,
+        estop: Lane = ESTOP,
     ) -> None:
         self.prefix = f"dtxd/{robot}"
         self._cfg, self._loop, self._handlers, self._status = cfg, loop, handlers, status
@@ -86,11 +192,24 @@ class Bridge:
         self._subscribed: dict[str, bool] = {}  # view key -> anyone subscribes (Zenoh tells us when it changes)
         self.rejected = 0  # bad commands, by put or get
         self.accepted = 0
+        self.intake = Intake(loop, self._handle, normal, estop)
+        self.intake.on_drops = self._dropped
+        self._lanes = {"normal": normal, "estop": estop}
         in_the_last = "in the last {s:.1f} s (the last: {last})"
-        self._bad_puts = _Throttle(loop, "dropped {n:,} more bad puts on {key} " + in_the_last)
-        self._failures = _Throttle(loop, "{n:,} more commands on {key} failed " + in_the_last)
-        self._zenoh_errors = _Throttle(loop, "{n:,} more Zenoh calls for {key} failed " + in_the_last)
+        self._bad_puts = Throttle(loop, "dropped {n:,} more bad puts on {key} " + in_the_last, logger=log)
+        self._failures = Throttle(loop, "{n:,} more commands on {key} failed " + in_the_last, logger=log)
+        self._zenoh_errors = Throttle(loop, "{n:,} more Zenoh calls for {key} failed " + in_the_last, logger=log)
         self._traced: set[tuple[str, str]] = set()  # (key, exception type): its traceback is logged once
+
+    @property
+    def dropped(self) -> int:
+        """Commands dropped unhandled: more were waiting than their lane holds."""
+        return self.intake.dropped
+
+    @property
+    def waiting(self) -> int:
+        """Commands queued for the loop, not yet handled."""
+        return self.intake.waiting
 
     def open(self) -> None:
         """Open the session and declare every key; BridgeError (one line) if that cannot be done."""
@@ -127,6 +246,8 @@ class Bridge:
         return f"cannot open the Zenoh session ({self._cfg.mode} on {endpoints}): {one_line(exc)}"
 
     def close(self) -> None:
+        for query in self.intake.close():
+            self._safely(f"{self.prefix}/status", query.drop)
         for throttle in (self._bad_puts, self._failures, self._zenoh_errors):
             throttle.flush()
         self._pubs.clear()
@@ -155,17 +276,42 @@ class Bridge:
         return callback
 
     def _from_zenoh(self, name: str, query: bool) -> Callable:
-        def callback(item: zenoh.Sample | zenoh.Query) -> None:  # on a Zenoh thread
-            payload = item.payload.to_bytes() if item.payload is not None else b""
-            self._loop.call_soon_threadsafe(self._handle, name, payload, item if query else None)
+        def callback(item: zenoh.Sample | zenoh.Query) -> None:  # on a Zenoh thread: as little as can be
+            def payload() -> bytes:
+                return item.payload.to_bytes() if item.payload is not None else b""
+
+            if not self.intake.offer(name, payload, item if query else None) and query:
+                self._busy(name, item)
 
         return callback
+
+    def _busy(self, name: str, query: zenoh.Query) -> None:
+        """Answer a dropped get at once, on the Zenoh thread (a put gets nothing: its sender asked for none)."""
+        key = f"{self.prefix}/{name}"
+        lane = self._lanes["estop" if name in URGENT else "normal"]
+        error = f"busy: {lane.queue} commands waiting, at most {lane.rate:g} handled a second; this one was dropped"
+        try:
+            query.reply_err(dumps({"ok": False, "key": key, "error": error, "time": time.time()}))
+            query.drop()
+        except Exception:  # the querier may be gone; the drop is counted all the same
+            pass
+
+    def _dropped(self, drops: dict[str, int]) -> None:
+        """Once a second at most, on the loop: what the intake dropped, in the log and on `error`."""
+        for name, n in drops.items():
+            key = f"{self.prefix}/{name}"
+            lane = self._lanes["estop" if name in URGENT else "normal"]
+            error = f"dropped {n:,} commands on {key}: more than {lane.queue} waiting, {lane.rate:g} handled a second"
+            log.warning("%s", error)
+            self._safely(key, self.publish, "error", {"ok": False, "key": key, "error": error, "time": time.time()})
 
     def _handle(self, name: str, payload: bytes, query: zenoh.Query | None) -> None:
         key = f"{self.prefix}/{name}"  # replies go out under the concrete key, whatever the query's
         try:
             if name == "status":
                 reply = self._status()
+            elif name not in self._handlers:
+                raise CommandError(f"{key} is not served by this daemon")
             else:
                 reply = self._handlers[name](payload)
                 self.accepted += 1

@@ -1,10 +1,16 @@
-"""The daemon's log: every line tagged `[robot mode]`, and each mode change at the level it deserves."""
+"""The daemon's log: every line tagged `[robot mode]`, each mode change at the level it deserves,
+and a throttle that keeps a flood of commands to a line a second (journald drops lines past its
+own rate limit, and they would be the important ones)."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
+import math
+import time
 
 log = logging.getLogger("dtxd")
+LOG_EVERY = 1.0  # s: at most one log line per key and kind of event in this long
 
 FORMAT = "%(asctime)s %(levelname)s [%(robot)s %(mode)s] %(name)s: %(message)s"
 
@@ -33,3 +39,49 @@ def log_mode(mode: str, reason: str) -> None:
     (log.warning if mode in ("safe", "error", "estop") else log.info)(
         "mode %s%s", mode, f": {reason}" if reason else ""
     )
+
+
+class Throttle:
+    """At most one log line per key and `every` s: the caller logs the first; the rest are counted
+    and summed up in one line when that time is over ("dropped 4,999 more bad puts on ...").
+
+    The summary's `{last}` is the last message held back: for a flood of e-stop toggles, the
+    state it ended in. Its calls run on the event loop (`loop` times the summaries).
+    """
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        summary: str,
+        every: float = LOG_EVERY,
+        logger: logging.Logger | None = None,
+        level: int = logging.WARNING,
+    ) -> None:
+        self._loop, self._summary, self._every = loop, summary, every
+        self._log, self._level = logger or log, level
+        self._last: dict[str, float] = {}  # key -> when its last line was logged
+        self._held: dict[str, list] = {}  # key -> [count, the last message, since, timer]
+
+    def allow(self, key: str, message: str) -> bool:
+        """True: log this one now. False: it was counted, for the summary line."""
+        now = time.monotonic()
+        held = self._held.get(key)
+        if held is None and now - self._last.get(key, -math.inf) >= self._every:
+            self._last[key] = now
+            return True
+        if held is None:
+            timer = self._loop.call_later(self._last[key] + self._every - now, self.flush, key)
+            held = self._held[key] = [0, "", self._last[key], timer]
+        held[0] += 1
+        held[1] = message if len(message) <= 200 else message[:200] + "..."
+        return False
+
+    def flush(self, key: str | None = None) -> None:
+        """Log the summary of `key` (or of every key) now."""
+        for k in [key] if key is not None else list(self._held):
+            if k not in self._held:
+                continue
+            count, message, since, timer = self._held.pop(k)
+            timer.cancel()
+            now = self._last[k] = time.monotonic()
+            self._log.log(self._level, self._summary.format(n=count, key=k, s=now - since, last=message))

@@ -6,7 +6,8 @@ paper's control at 15 Hz in a thread of its own on the wall clock; every tick it
 record, which the daemon publishes on Zenoh and the recorder stores. Commands from Zenoh arrive
 on the asyncio loop and act on the timeline, the pattern and the e-stop, which the task reads
 each tick: nothing a client sends runs in the control thread. Every exit path leaves the
-servos with torque off.
+servos with torque off. Accepted commands are logged like refused ones: the first of a key in
+a second as it comes, the rest summed up in one line (`Throttle`).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from dtxd.control.safety import EstopLatch
 from dtxd.control.task import Controller, ControlTask, TickRecord, WallClock
 from dtxd.control.timeline import Timeline, TimelineFull, make_pattern
 from dtxd.daemon.bridge import Bridge
-from dtxd.daemon.logs import log_mode
+from dtxd.daemon.logs import Throttle, log_mode
 from dtxd.daemon.notify import sd_notify
 from dtxd.daemon.status import health, identity
 from dtxd.daemon.storage import estop_path, recording
@@ -37,9 +38,10 @@ from dtxd.daemon.telemetry import publish_tick
 from dtxd.daemon.viewfeed import ViewFeed
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
 from dtxd.versions import versions
-from dtxd.wire import CommandError, parse_estop, parse_pattern, parse_target
+from dtxd.wire import CommandError, parse_clear, parse_estop, parse_pattern, parse_target
 
 log = logging.getLogger("dtxd")
+_SUMMARY = "{n:,} more commands on {key} in the last {s:.1f} s (the last: {last})"
 
 
 class Daemon:
@@ -79,6 +81,10 @@ class Daemon:
         self.bridge: Bridge | None = None
         self.devices: Devices | None = None
         self.view: ViewFeed | None = None
+        self.recorder: Recorder | None = None
+        self._said: dict[int, Throttle] = {}  # log level -> the throttle of accepted commands (made in run)
+        self._modes: Throttle | None = None  # the throttle of mode changes (made in run)
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.started = time.monotonic()
         self.tick_listeners: list = []  # called with each TickRecord (eval records runs)
         self.observers: list = []  # called with each TickRecord and its Observation (eval's .rrd recordings)
@@ -109,26 +115,63 @@ class Daemon:
             self.timeline.schedule(hits)
         except TimelineFull as exc:
             raise CommandError(str(exc)) from None
-        return {"scheduled": len(hits), "pending": len(self.timeline.pending(time.monotonic()))}
+        pending = self.timeline.count_pending(time.monotonic())
+        sender = f" from {hits[0].sender}" if hits[0].sender else ""
+        self._say("cmd/target", logging.INFO, f"target: {len(hits)} hit(s) scheduled{sender}, {pending} pending")
+        return {"scheduled": len(hits), "pending": pending}
+
+    def on_clear(self, payload: bytes) -> dict:
+        """cmd/clear: the clients' hits (all, or one sender's) go; the pattern's stay."""
+        cmd = parse_clear(payload)
+        cleared = self.timeline.clear_asked(time.monotonic(), cmd.sender)
+        whose = f"of {cmd.sender}" if cmd.sender is not None else "of every client"
+        self._say("cmd/clear", logging.INFO, f"schedule cleared: {cleared} hit(s) {whose}")
+        return {"cleared": cleared, "pending": self.timeline.count_pending(time.monotonic())}
 
     def on_pattern(self, payload: bytes) -> dict:
         cmd = parse_pattern(payload)
         self.pattern = make_pattern(cmd.pattern, self.trained.rate, cmd.seed)
         if self.task is not None:
             self.task.pattern = self.pattern
-        log.info("pattern %s (seed %d)", cmd.pattern, cmd.seed)
+        self._say("cmd/pattern", logging.INFO, f"pattern {cmd.pattern} (seed {cmd.seed})")
         return {"pattern": cmd.pattern}
 
     def on_estop(self, payload: bytes) -> dict:
+        """cmd/estop. The reply says what is true: `persisted` is whether the file holds it.
+
+        Engaging always engages (in memory if the file cannot be written: then `persisted` is
+        false, `error` says why, and the error is published). A clear that cannot be written is
+        refused, and the e-stop stays engaged. Engaging also clears the clients' schedule.
+        """
         cmd = parse_estop(payload)
+        latch = self.safety.latch
         try:
             self.safety.estopped = cmd.engage
-        except OSError as exc:  # engaged in memory all the same; a clear that cannot be stored is refused
-            log.error("e-stop file %s: %s", self.safety.latch.path, exc)
+        except OSError:  # engaged in memory all the same; a clear that cannot be stored is refused
             if not cmd.engage:
-                raise CommandError(f"cannot clear the e-stop: {self.safety.latch.path}: {exc}") from None
-        log.warning("e-stop %s", "ENGAGED: torque off" if cmd.engage else "cleared")
-        return {"estop": cmd.engage, "persisted": str(self.safety.latch.path)}
+                raise CommandError(f"cannot clear the e-stop, it stays engaged: {latch.error}") from None
+            return self._engaged_in_memory(latch.error)
+        cleared = self.timeline.clear_asked(time.monotonic()) if cmd.engage else 0
+        self._say("cmd/estop", logging.WARNING, "e-stop ENGAGED: torque off" if cmd.engage else "e-stop cleared")
+        reply = {"estop": cmd.engage, "persisted": latch.path is not None, "file": str(latch.path or "")}
+        return reply | ({"cleared": cleared} if cmd.engage else {})
+
+    def _engaged_in_memory(self, error: str) -> dict:
+        cleared = self.timeline.clear_asked(time.monotonic())
+        self._say("cmd/estop", logging.ERROR, f"e-stop ENGAGED: torque off, but in memory only: {error}")
+        self._publish_error("estop", f"e-stop engaged in memory only (a restart would release it): {error}")
+        file = str(self.safety.latch.path)
+        return {"estop": True, "persisted": False, "file": file, "error": error, "cleared": cleared}
+
+    def _say(self, key: str, level: int, message: str) -> None:
+        """Log an accepted command: at most one line per key and second, the rest summed up."""
+        said = self._said.get(min(level, logging.WARNING))  # an error shares the warnings' throttle
+        if said is None or said.allow(key, message):
+            log.log(level, "%s", message)
+
+    def _publish_error(self, source: str, error: str) -> None:
+        if self.bridge is not None:
+            self.bridge.publish("error", {"source": source, "error": error, "time": time.time()})
 
     def status(self) -> dict:
         """The status document (queryable dtxd/<robot>/status)."""
@@ -139,18 +182,26 @@ class Daemon:
         """Run until `stop` is set; the servos end with torque off whatever happens."""
         torch.set_num_threads(self.cfg.daemon.threads)
         loop = asyncio.get_running_loop()
-        handlers = {"cmd/target": self.on_target, "cmd/pattern": self.on_pattern, "cmd/estop": self.on_estop}
+        handlers = {
+            "cmd/target": self.on_target,
+            "cmd/pattern": self.on_pattern,
+            "cmd/estop": self.on_estop,
+            "cmd/clear": self.on_clear,
+        }
         self.bridge = Bridge(self.cfg.zenoh, self.robot, loop, handlers, self.status)
+        self._said = {level: Throttle(loop, _SUMMARY, level=level) for level in (logging.INFO, logging.WARNING)}
+        self._modes = Throttle(loop, "{n:,} more mode changes in the last {s:.1f} s (the last: mode {last})")
+        self._loop = loop
         halt, failed = threading.Event(), []
         try:
             self.bridge.open()  # first: a second daemon on the same endpoint stops before it opens any device
-            if self.safety.estopped:
-                log.warning("e-stop engaged (kept in %s): torque off until cleared", self.safety.latch.path)
+            self._say_estop_at_start()
             with open_devices(self.cfg, self.sim, self.seed) as dev:
                 self.devices = dev
                 await loop.run_in_executor(None, wait_for_sensors, dev, self.cfg.sound.window)
                 self.view = ViewFeed(self.bridge, self.cfg.view)  # the view's frames, from a thread of its own
                 with self._supervised(dev), self._recording(dev) as recorder, self.view:
+                    self.recorder = recorder
                     self.task = self._task(dev, [self.view, *([recorder] if recorder else []), *self.observers])
                     gc.collect()  # start-up objects live as long as the process: keep them out of full passes
                     gc.freeze()
@@ -170,7 +221,17 @@ class Daemon:
             gc.unfreeze()  # a process that runs daemons one after another (eval, tests) frees them again
             sd_notify("STOPPING=1")
             self._state = ("stopped", "")
+            for said in [*self._said.values(), self._modes]:
+                said.flush()
             self.bridge.close()
+
+    def _say_estop_at_start(self) -> None:
+        latch = self.safety.latch
+        if latch.error:  # an unreadable latch holds the arm: say so where the operator looks
+            log.error("e-stop engaged: %s; torque off until the file can be read and the e-stop cleared", latch.error)
+            self._publish_error("estop", f"e-stop held engaged: {latch.error}")
+        elif self.safety.estopped:
+            log.warning("e-stop engaged (kept in %s): torque off until cleared", latch.path)
 
     def _control(self, halt: threading.Event, failed: list, loop: asyncio.AbstractEventLoop, stop) -> None:
         """The control thread; an exception ends the daemon (with torque off), never silently."""
@@ -193,8 +254,20 @@ class Daemon:
             pattern=self.pattern,
             listeners=[self._publish, *listeners],
         )
-        task.on_mode = log_mode
+        task.on_mode = self._mode_changed
         return task
+
+    def _mode_changed(self, mode: str, reason: str) -> None:
+        """On the control thread: the line is the loop's to write, throttled (e-stop toggles flip it every tick)."""
+        if self._loop is None:
+            log_mode(mode, reason)
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is gone: the daemon has stopped
+            self._loop.call_soon_threadsafe(self._say_mode, mode, reason)
+
+    def _say_mode(self, mode: str, reason: str) -> None:
+        if self._modes is None or self._modes.allow("mode", f"{mode}{': ' + reason if reason else ''}"):
+            log_mode(mode, reason)
 
     @contextlib.contextmanager
     def _supervised(self, dev: Devices):
@@ -204,12 +277,18 @@ class Daemon:
 
     def _driver_error(self, source: str, error: str) -> None:
         log.error("%s: %s", source, error)
-        self.bridge.publish("error", {"source": source, "error": error, "time": time.time()})
+        self._publish_error(source, error)
 
     def _recording(self, dev: Devices) -> contextlib.AbstractContextManager[Recorder | None]:
         t = self.trained
         attrs = {"seed": self.seed, "sim": self.sim, "control_rate": t.rate, "calibration": t.calibration.as_dict()}
-        return recording(self.cfg.daemon.record, self.robot, {**attrs, "versions": versions()}, dev.background)
+        attrs["versions"] = versions()
+        return recording(self.cfg.daemon.record, self.robot, attrs, dev.background, self._recording_failed)
+
+    def _recording_failed(self, error: str) -> None:
+        """The recorder stopped (on the control thread): control goes on, and everyone is told."""
+        log.error("recording stopped, control goes on: %s", error)
+        self._publish_error("recorder", f"recording stopped: {error}")
 
     def _publish(self, rec: TickRecord, obs: Observation | None) -> None:
         sd_notify("WATCHDOG=1")  # a hung loop stops these and systemd restarts the daemon

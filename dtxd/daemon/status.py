@@ -24,6 +24,7 @@ class Running(Protocol):
     bridge: Any
     view: Any
     devices: Any
+    recorder: Any
 
 
 def identity(daemon: Any) -> dict:
@@ -54,21 +55,41 @@ def _drivers(d: Running) -> dict:
     }
 
 
+def _latch(d: Running) -> dict:
+    """Where the e-stop is kept, and whether the file says what the daemon holds (error: why not)."""
+    latch = d.safety.latch
+    return {"file": str(latch.path) if latch.path else None, "ok": not latch.error, "error": latch.error or None}
+
+
+def _recording(d: Running) -> dict | None:
+    """The recorder's state: None when not recording; ok false, with the error, once it stopped."""
+    r = d.recorder
+    if r is None:
+        return None
+    return {"ok": not r.failure, "path": str(r.writer.path), "steps": r.writer.n_steps, "error": r.failure or None}
+
+
 def health(d: Running) -> dict:
-    """The part that changes: mode, schedule, counters and the drivers' states."""
+    """The part that changes: mode, schedule, counters and the drivers' states.
+
+    Cheap by design (a status flood must not slow the control): counts, no lists, no I/O.
+    """
     counters = dataclasses.asdict(d.task.counters) if d.task is not None else {}
     return {
         "mode": d.mode,
         "reason": d.reason,
         "pattern": d.pattern.name,
         "estop": d.safety.estopped,
-        "pending_targets": len(d.timeline.pending(time.monotonic())),
+        "estop_latch": _latch(d),
+        "recording": _recording(d),
+        "pending_targets": d.timeline.count_pending(time.monotonic()),
         "uptime": time.monotonic() - d.started,
         "counters": {
             **counters,
             "watchdog_expiries": getattr(d.task.robot, "watchdog_expiries", 0) if d.task else 0,
             "restarts": d.supervisor.restarts if d.supervisor else 0,
             "commands_rejected": d.bridge.rejected if d.bridge else 0,
+            "commands_dropped": d.bridge.dropped if d.bridge else 0,
             "commands_clamped": d.safety.clamped,
             "commands_braked": d.safety.braked,
             "view_frames_published": d.view.published if d.view else 0,

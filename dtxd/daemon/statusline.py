@@ -61,12 +61,14 @@ class Tally:
 
 
 def line(daemon, tally: Tally) -> str:
-    """One status line from the daemon's counters and the tally."""
+    """One status line from the daemon's counters and the tally; a stopped recorder is named at its end."""
     c = daemon.counters
+    recorder = getattr(daemon, "recorder", None)
+    stopped = f" | RECORDING STOPPED: {recorder.failure}" if recorder is not None and recorder.failure else ""
     return (
         f"dtxd {daemon.robot}: {daemon.mode} | pattern {daemon.pattern.name} | asked {tally.asked}, "
         f"landed {tally.landed} (+-{TOLERANCE} step), unrequested {tally.unrequested} | "
-        f"overruns {c.get('overruns', 0)} | compute p99 {tally.compute_p99_ms:.1f} ms"
+        f"overruns {c.get('overruns', 0)} | compute p99 {tally.compute_p99_ms:.1f} ms{stopped}"
     )
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,14 +33,19 @@ def estop_path(cfg, robot: str) -> Path:
 
 
 @contextlib.contextmanager
-def recording(folder: str, robot: str, attrs: dict, background: np.ndarray) -> Iterator[Recorder | None]:
-    """A recorder into a new dataset <folder>/run-<robot>-<time>.zarr, closed on exit; None without a folder."""
+def recording(
+    folder: str, robot: str, attrs: dict, background: np.ndarray, on_failure: Callable[[str], None] | None = None
+) -> Iterator[Recorder | None]:
+    """A recorder into a new dataset <folder>/run-<robot>-<time>.zarr, closed on exit; None without a folder.
+
+    `on_failure`: see Recorder (the daemon's recorder stops on a write error, and control goes on).
+    """
     if not folder:
         yield None
         return
     path = Path(folder) / f"run-{robot}-{time.strftime('%Y%m%d-%H%M%S')}.zarr"
     path.parent.mkdir(parents=True, exist_ok=True)
-    recorder = Recorder(DatasetWriter(path, attrs, background))
+    recorder = Recorder(DatasetWriter(path, attrs, background), on_failure=on_failure)
     try:
         yield recorder
     finally:
