@@ -18,7 +18,6 @@ from collections.abc import Callable
 from sim.dxl_bus import DxlBusTwin
 from sim.mic_twin import MicTwin
 from sim.params import WorldParams
-from sim.rs_twin import RealSenseTwin
 from sim.sound import drum_filter
 from sim.world import MOTORS, World
 
@@ -78,8 +77,15 @@ def run_paced(
             stop.wait(-lag)
 
 
+def _camera_twin(world: World, fps: int):
+    """The D435 twin, imported here: a rig without a camera runs where pyrealsense2 is not installed."""
+    from sim.rs_twin import RealSenseTwin
+
+    return RealSenseTwin(world.params.camera, fps=fps)
+
+
 class TwinRig:
-    """World + servo bus + camera + microphone, advanced together."""
+    """World + servo bus + camera (unless `camera` is off) + microphone, advanced together."""
 
     def __init__(
         self,
@@ -87,14 +93,15 @@ class TwinRig:
         seed: int = 0,
         ids: tuple[int, ...] = (1, 2),
         camera_fps: int = 30,
+        camera: bool = True,
     ) -> None:
         self.world = World(params, seed=seed)
         self.bus = DxlBusTwin(ids, stall_torque=self.world.params.servo.stall_torque)
         self.physics = BusPhysics(self.world, self.bus)
-        self.camera = RealSenseTwin(self.world.params.camera, fps=camera_fps)
+        self.camera = _camera_twin(self.world, camera_fps) if camera else None  # None: no frames are rendered
         self.camera_fps = camera_fps
         self.mic = MicTwin(self.world.params.sound.sample_rate)
-        self.background = self.world.render_background()
+        self.background = self.world.render_background() if camera else None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.overruns = 0  # physics chunks that fell more than a frame behind the wall clock
@@ -123,7 +130,7 @@ class TwinRig:
             self.physics.advance(chunk)
             self.mic.write(self.world.pull_audio())
             k += 1
-            if k % per_frame == 0:
+            if self.camera is not None and k % per_frame == 0:
                 self.camera.push(self.world.render(), self.world.time)
 
         def skipped() -> None:

@@ -88,7 +88,7 @@ def build_task(
         cfg.control.T_control,
         timeline=timeline or Timeline(),
         pattern=pattern or Pattern(),
-        staleness=Staleness(d.stale_joints, d.stale_frame, d.stale_audio),
+        staleness=Staleness(d.stale_joints, d.stale_frame if robot.has_camera else math.inf, d.stale_audio),
         listeners=list(listeners),
     )
 

@@ -1,4 +1,8 @@
-"""The hardware bundle: the three drivers, active, and the state cache they feed (or their twins with --sim)."""
+"""The hardware bundle: the drivers, active, and the state cache they feed (or their twins with --sim).
+
+The camera is optional: a model that needs no image runs without it (`[d435] enabled = false`,
+or an install without pyrealsense2, the `[camera]` extra); see `camera_for`.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers import d435
 from drivers.base import Driver, DriverError, State
 from drivers.d435 import D435Driver
 from drivers.mic import MicDriver
@@ -25,56 +30,83 @@ FRAME_WAIT = 2.0  # s to wait for the first camera frame and audio before contro
 
 @dataclass
 class Devices:
-    """The three drivers, active, and the cache they feed."""
+    """The drivers, active, and the cache they feed."""
 
     bus: XM430Driver
-    camera: D435Driver
+    camera: D435Driver | None  # None: running without a camera
     mic: MicDriver
     cache: StateCache
-    background: np.ndarray
+    background: np.ndarray | None  # the empty scene, for the silhouettes; None without a camera
     twins: object | None = None  # the TwinRig under --sim (tests inject faults through it), else None
     bus_lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)  # the control thread or the supervisor
 
+    @property
+    def drivers(self) -> tuple[Driver, ...]:
+        """The drivers that are open, the bus first."""
+        return tuple(d for d in (self.bus, self.camera, self.mic) if d is not None)
+
+
+def camera_for(cfg: Config, needs_image: bool) -> bool:
+    """Whether to open the camera: off when the config says so or pyrealsense2 is missing, unless the model needs it.
+
+    A model that needs an image refuses to start without one: ValueError for the config
+    (`[d435] enabled = false`), DriverError naming the missing extra for the install.
+    """
+    if not cfg.d435.enabled:
+        if needs_image:
+            raise ValueError("[d435] enabled = false, but the model sees images: enable the camera or use a 1- model")
+        return False
+    if d435.rs is None:
+        if needs_image:
+            d435.require_realsense()
+        log.warning("pyrealsense2 is not installed (the [camera] extra): running without the camera")
+        return False
+    return True
+
 
 @contextlib.contextmanager
-def open_devices(cfg: Config, sim: bool, seed: int, background: np.ndarray | None = None) -> Iterator[Devices]:
-    """Configure and activate the drivers (on the twins with `sim`); always leave them safe."""
+def open_devices(cfg: Config, sim: bool, seed: int, camera: bool = True) -> Iterator[Devices]:
+    """Configure and activate the drivers (on the twins with `sim`; the camera only with `camera`); always safe."""
     stack = contextlib.ExitStack()
     with stack:
-        xm430_cfg, d435_cfg, mic_cfg, device, rig = cfg.xm430, cfg.d435, cfg.mic, None, None
+        xm430_cfg, mic_cfg, device, rig, background = cfg.xm430, cfg.mic, None, None, None
         if sim:
             from sim.rig import TwinRig
 
-            rig = stack.enter_context(TwinRig(seed=seed, ids=cfg.xm430.ids))
+            rig = stack.enter_context(TwinRig(seed=seed, ids=cfg.xm430.ids, camera=camera))
             xm430_cfg = dataclasses.replace(xm430_cfg, port=rig.bus.port)
             mic_cfg = dataclasses.replace(mic_cfg, device=rig.mic.device_name)
-            device, background = rig.camera.device, rig.background
-        bus, camera, mic = XM430Driver(xm430_cfg), D435Driver(d435_cfg, device=device), MicDriver(mic_cfg)
-        cache = StateCache(audio_window=mic.window)
-        camera.add_listener(cache.on_frame)
+            device, background = (rig.camera.device if camera else None), rig.background
+        cam = D435Driver(cfg.d435, device=device) if camera else None
+        dev = Devices(XM430Driver(xm430_cfg), cam, MicDriver(mic_cfg), None, background, rig)
+        dev.cache = StateCache(audio_window=dev.mic.window)
+        if cam is not None:
+            cam.add_listener(dev.cache.on_frame)
         # The bus first: a wrong port is the likeliest mistake. The drivers close before the rig
         # (ExitStack unwinds in reverse), so the twins outlive the drivers talking to them.
-        for driver in (bus, camera, mic):
+        for driver in dev.drivers:
             stack.callback(driver.close)
             driver.configure()
-        if background is None:
+        if cam is not None and dev.background is None:
             raise DriverError("no background frame: the empty-scene picture is needed for the silhouettes")
-        for driver in (bus, camera, mic):
+        for driver in dev.drivers:
             driver.activate()
         if sim:
             rig.run_realtime()
-        yield Devices(bus, camera, mic, cache, background, rig)
+        yield dev
 
 
 def wait_for_sensors(dev: Devices, window: int) -> None:
-    """Block until the camera and the microphone have delivered, or raise DriverError."""
+    """Block until the camera (if any) and the microphone have delivered, or raise DriverError."""
     deadline = time.monotonic() + FRAME_WAIT
     while time.monotonic() < deadline:
         snap = dev.cache.snapshot(time.monotonic(), window)
-        if snap.frame is not None and snap.audio is not None and snap.audio.missing == 0:
+        seen = snap.frame is not None or dev.camera is None
+        if seen and snap.audio is not None and snap.audio.missing == 0:
             return
         time.sleep(0.02)
-    raise DriverError(f"no camera frame or not {window} audio samples within {FRAME_WAIT} s of starting")
+    what = "no camera frame or not" if dev.camera is not None else "not"
+    raise DriverError(f"{what} {window} audio samples within {FRAME_WAIT} s of starting")
 
 
 class Supervisor:

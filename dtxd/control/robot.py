@@ -73,6 +73,7 @@ class Robot(Protocol):
     """What the control task reads and commands."""
 
     motors: int
+    has_camera: bool  # False: no frames ever come, and their age is not judged
 
     def read(self, t: float) -> Observation:
         """The observation at tick time t; BusFault when the servos gave nothing."""
@@ -86,8 +87,10 @@ class Robot(Protocol):
 class _Perception:
     """Frame -> (mask, flow) once per new frame, audio window -> (v, o)."""
 
-    def __init__(self, background: np.ndarray, image: ImageConfig, calibration: SoundCalibration | None, rate: float):
-        self.pipeline = ImagePipeline(background, image)
+    def __init__(
+        self, background: np.ndarray | None, image: ImageConfig, calibration: SoundCalibration | None, rate: float
+    ):
+        self.pipeline = ImagePipeline(background, image) if background is not None else None  # None: no camera
         self.calibration, self.sample_rate = calibration, rate
         self.mask: np.ndarray | None = None
         self.flow: np.ndarray | None = None
@@ -126,6 +129,7 @@ class DriverRobot:
     def __init__(self, devices, image: ImageConfig, calibration: SoundCalibration | None, window: int) -> None:
         self.devices, self.window = devices, window
         self.motors = len(devices.bus.config.ids)
+        self.has_camera = devices.camera is not None
         self._perception = _Perception(devices.background, image, calibration, devices.mic.config.sample_rate)
         self._frame_seq = -1
         self.watchdog_expiries = 0
@@ -197,6 +201,7 @@ class WorldRobot:
     ) -> None:
         self.world, self.window, self.render = world, window, render
         self.motors = 2
+        self.has_camera = True  # the world renders whenever `render` is on
         self.period = 1.0 / world.params.control_rate
         self.background = world.render_background()
         self._perception = _Perception(self.background, image, calibration, world.params.sound.sample_rate)

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from dtxd.control.build import baseline_policy, build_task, driver_robot, dtxnet_policy, safety_for
-from dtxd.control.devices import Devices, Supervisor, open_devices, wait_for_sensors
+from dtxd.control.devices import Devices, Supervisor, camera_for, open_devices, wait_for_sensors
 from dtxd.control.recorder import Recorder
 from dtxd.control.robot import Observation
 from dtxd.control.safety import EstopLatch
@@ -70,6 +70,9 @@ class Daemon:
             self.checkpoint, self.model_hash = None, None
             self.policy = baseline_policy(cfg, controller)
         self.trained, self.controller = self.policy.trained, self.policy.controller
+        self.camera = camera_for(cfg, self.controller.needs_image)  # before anything is armed
+        if cfg.daemon.record and not self.camera:
+            raise ValueError("[daemon] record needs the camera: a dataset holds its frames; set [d435] enabled")
         if self.trained.calibration is None:
             raise ValueError("no sound calibration: set [sound] v_thre and v_ref, or give a DTXNET checkpoint")
         self.safety = safety_for(cfg, self.trained, EstopLatch(estop_path(cfg, self.robot)))
@@ -196,7 +199,7 @@ class Daemon:
         try:
             self.bridge.open()  # first: a second daemon on the same endpoint stops before it opens any device
             self._say_estop_at_start()
-            with open_devices(self.cfg, self.sim, self.seed) as dev:
+            with open_devices(self.cfg, self.sim, self.seed, camera=self.camera) as dev:
                 self.devices = dev
                 await loop.run_in_executor(None, wait_for_sensors, dev, self.cfg.sound.window)
                 self.view = ViewFeed(self.bridge, self.cfg.view)  # the view's frames, from a thread of its own
@@ -272,7 +275,7 @@ class Daemon:
     @contextlib.contextmanager
     def _supervised(self, dev: Devices):
         locks = {dev.bus: dev.bus_lock}
-        with Supervisor((dev.bus, dev.camera, dev.mic), self._driver_error, locks) as self.supervisor:
+        with Supervisor(dev.drivers, self._driver_error, locks) as self.supervisor:
             yield
 
     def _driver_error(self, source: str, error: str) -> None:

@@ -49,8 +49,9 @@ def identity(daemon: Any) -> dict:
 def _drivers(d: Running) -> dict:
     if d.devices is None:
         return {}
+    off = {"state": "off", "error": None}  # a camera left out: a model that needs no image, or no pyrealsense2
     return {
-        name: {"state": driver.state.value, "error": driver.error}
+        name: {"state": driver.state.value, "error": driver.error} if driver is not None else off
         for name, driver in (("bus", d.devices.bus), ("camera", d.devices.camera), ("mic", d.devices.mic))
     }
 

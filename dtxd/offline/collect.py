@@ -205,7 +205,7 @@ def _rig(cfg: Config, sim: bool, lockstep: bool) -> Iterator[Rig]:
         return
     with open_devices(cfg, sim, cfg.collect.seed) as dev:
         wait_for_sensors(dev, cfg.sound.window)
-        drivers, warn = (dev.bus, dev.camera, dev.mic), lambda name, err: log.warning("%s: %s", name, err)
+        drivers, warn = dev.drivers, lambda name, err: log.warning("%s: %s", name, err)
         with Supervisor(drivers, warn, {dev.bus: dev.bus_lock}) as sup:
             yield Rig(driver_robot(cfg, dev, trained), dev.background, WallClock(), lambda: sup.restarts)
 
