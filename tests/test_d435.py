@@ -13,6 +13,7 @@ import pytest
 from drivers.base import DeviceNotFound, DriverError, LifecycleError, Sample, State
 from drivers.d435 import ColorFrame, D435Config, D435Driver
 from sim.rs_twin import TWIN_SERIAL, RealSenseTwin
+from tests.support.loopback import wait_for
 
 WAIT = 2.0  # s, longest wait for frames to reach a listener
 
@@ -139,12 +140,10 @@ def test_a_slow_listener_overflows_the_queue_and_it_is_counted(twin: RealSenseTw
         assert entered.wait(WAIT)  # frame 0 is now with the listener, the queue is empty
         for n in range(1, 10):
             twin.push(blank(n), n / 30.0)
-        deadline = time.monotonic() + WAIT
-        while driver.stats.received < 10 and time.monotonic() < deadline:
-            time.sleep(0.001)
+        assert wait_for(lambda: driver.stats.received >= 10, WAIT)
         release.set()
         samples = got.wait_for(3)
-        time.sleep(0.05)  # nothing more may come
+        time.sleep(0.05)  # a quiet time in which nothing more may come: a duration, not a wait
     finally:
         driver.close()
     assert [s.value.frame_number for s in got.samples] == [0, 8, 9]
@@ -261,7 +260,7 @@ def test_after_close_the_sensor_is_stopped_and_released(twin: RealSenseTwin) -> 
     got.wait_for(1)
     driver.close()
     twin.push(blank(), 1 / 30)
-    time.sleep(0.05)
+    time.sleep(0.05)  # a quiet time in which nothing may come: a duration, not a wait
     assert len(got.samples) == 1 and driver.stats.received == 1
     # Opening succeeds only on a closed sensor, and librealsense closes only a stopped one.
     twin.sensor.open(twin.profile)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,8 @@ from dtxd.config import Config, DaemonConfig, ZenohConfig
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.transport import session_config
-from tests.support.loopback import free_port
+from tests.support.daemon import wait_mode, wait_ticks
+from tests.support.loopback import free_port, wait_for, wait_subscribed
 
 PORT = free_port()  # one style of port picking: the OS's free loopback port
 
@@ -36,11 +38,13 @@ def daemon(small_model, zcfg):
     assert d.devices.bus.state.value == "finalized"  # closed: torque off on the way out
 
 
-def _collect(zcfg: ZenohConfig, key: str, seconds: float) -> list[dict]:
+def _collect(daemon: Daemon, zcfg: ZenohConfig, name: str, until: Callable[[list[dict]], bool]) -> list[dict]:
+    """The messages on dtxd/sim/<name> until `until` holds of them (15 s at most)."""
     got: list[dict] = []
     with zenoh.open(session_config(zcfg, client=True)) as s:
-        sub = s.declare_subscriber(key, lambda smp: got.append(json.loads(smp.payload.to_bytes())))
-        time.sleep(seconds)
+        sub = s.declare_subscriber(f"dtxd/sim/{name}", lambda smp: got.append(json.loads(smp.payload.to_bytes())))
+        assert wait_subscribed(daemon.bridge, name)
+        wait_for(lambda: until(got), 15.0)
         sub.undeclare()
     return got
 
@@ -54,8 +58,16 @@ def test_status_names_the_robot_the_model_and_the_mode(daemon, zcfg) -> None:
 
 
 def test_control_telemetry_arrives_at_15_hz_with_every_field(daemon, zcfg) -> None:
-    msgs = _collect(zcfg, "dtxd/sim/control", 2.0)
-    assert 12 <= len(msgs) <= 34  # a loaded machine overruns; the rate itself is checked below
+    arrived: list[float] = []
+
+    def until(got: list[dict]) -> bool:  # 31 ticks: 2 s at 15 Hz
+        arrived.extend(time.monotonic() for _ in range(len(got) - len(arrived)))
+        return len(got) >= 31
+
+    msgs = _collect(daemon, zcfg, "control", until)
+    assert len(msgs) >= 31
+    # 12 to 34 messages in 2 s: a loaded machine overruns; the rate itself is checked below
+    assert 11 / 2 <= (len(arrived) - 1) / (arrived[-1] - arrived[0]) <= 33 / 2
     periods = (msgs[-1]["tick"] - msgs[0]["tick"]) + (msgs[-1]["overruns"] - msgs[0]["overruns"])
     assert periods / (msgs[-1]["time"] - msgs[0]["time"]) == pytest.approx(15.0, rel=0.15)
     m = msgs[-1]
@@ -71,7 +83,7 @@ def test_control_telemetry_arrives_at_15_hz_with_every_field(daemon, zcfg) -> No
 def test_a_target_is_scheduled_and_enters_the_horizon(daemon, zcfg) -> None:
     reply = request(zcfg, "sim", "cmd/target", {"volume": 1.5, "in": 0.4})
     assert reply["ok"] and reply["scheduled"] == 1
-    msgs = _collect(zcfg, "dtxd/sim/control", 0.5)
+    msgs = _collect(daemon, zcfg, "control", lambda got: any(1.5 in m["target"] for m in got))
     assert any(1.5 in m["target"] for m in msgs)
 
 
@@ -82,9 +94,10 @@ def test_bad_commands_are_refused_by_get_and_published_for_put(daemon, zcfg) -> 
     errors: list[dict] = []
     with zenoh.open(session_config(zcfg, client=True)) as s:
         sub = s.declare_subscriber("dtxd/sim/error", lambda smp: errors.append(json.loads(smp.payload.to_bytes())))
+        assert wait_subscribed(daemon.bridge, "error")
         s.put("dtxd/sim/cmd/target", b"{not json")
         s.put("dtxd/sim/cmd/estop", b'{"v": 1, "estop": "maybe"}')
-        time.sleep(0.5)
+        wait_for(lambda: len(errors) >= 2 and daemon.bridge.rejected >= before + 2)
         sub.undeclare()
     assert daemon.bridge.rejected == before + 2 and daemon.mode == "run"
     by_key = {e["key"]: e["error"] for e in errors}  # two keys: no order between them
@@ -94,22 +107,23 @@ def test_bad_commands_are_refused_by_get_and_published_for_put(daemon, zcfg) -> 
 
 def test_estop_holds_zero_torque_until_cleared(daemon, zcfg) -> None:
     assert request(zcfg, "sim", "cmd/estop", {"estop": True})["estop"] is True
-    time.sleep(0.4)
+    assert wait_mode(daemon, "estop")
     assert daemon.mode == "estop"
-    msgs = _collect(zcfg, "dtxd/sim/control", 0.5)
+    msgs = _collect(daemon, zcfg, "control", lambda got: len(got) >= 8)  # half a second of ticks
     assert msgs and all(m["command"] == [0.0, 0.0] for m in msgs)
     request(zcfg, "sim", "cmd/estop", {"estop": False})
-    time.sleep(0.4)
+    assert wait_mode(daemon, "run")
     assert daemon.mode == "run"
 
 
 def test_a_stale_camera_puts_the_daemon_in_safe_mode_and_it_recovers(daemon) -> None:
     daemon.devices.camera.deactivate()
-    time.sleep(0.8)
+    assert wait_mode(daemon, "safe")  # its frame is 0.3 s old
+    assert wait_ticks(daemon, 3)  # a few ticks held in safe mode
     assert daemon.mode == "safe" and "camera" in daemon.reason
     assert np.allclose(daemon.last.command, 0.0)
     daemon.devices.camera.activate()
-    time.sleep(0.8)
+    assert wait_mode(daemon, "run")
     assert daemon.mode == "run"
 
 
@@ -150,5 +164,5 @@ def test_each_bad_command_gets_an_error_reply_and_the_daemon_keeps_controlling(d
         replies = list(s.get("dtxd/sim/cmd/target", payload=payload, timeout=3.0))
     assert len(replies) == 1 and replies[0].err is not None
     assert named in json.loads(replies[0].err.payload.to_bytes())["error"]
-    time.sleep(0.2)
+    assert wait_ticks(daemon, 2)
     assert daemon.mode == "run" and daemon.counters["ticks"] > ticks

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +17,7 @@ from dtxd.daemon.threaded import running_in_thread
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.perception.image import ImageConfig, silhouette
 from tests.support.checkpoints import SHIPPED, variant
-from tests.support.loopback import free_port
+from tests.support.loopback import free_port, wait_for
 
 PORT = free_port()  # one style of port picking: the OS's free loopback port
 PORT_1 = free_port()
@@ -67,7 +66,7 @@ def test_the_running_daemon_perceives_and_ticks_as_its_checkpoint_says(
     with running_in_thread(Daemon(cfg, sim=True, seed=1, override_checkpoint=override)) as daemon:
         daemon.task.listeners.append(lambda rec, obs: seen.append(obs))
         daemon.tick_listeners.append(records.append)
-        time.sleep(2.0)
+        assert wait_for(lambda: sum(o is not None and o.image is not None for o in seen) >= 10, 30)  # 1 s at 10 Hz
         background, status = daemon.devices.background, daemon.status()
     frames = [obs for obs in seen if obs is not None and obs.image is not None]
     assert len(frames) >= 10

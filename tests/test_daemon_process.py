@@ -16,7 +16,7 @@ import zenoh
 
 from dtxd.config import ZenohConfig
 from dtxd.transport import session_config
-from tests.support.loopback import free_port
+from tests.support.loopback import free_port, wait_for
 from tests.support.notify import Notifications
 
 PORT = free_port()  # one style of port picking: the OS's free loopback port
@@ -46,14 +46,18 @@ def test_dtxd_sim_is_ready_pings_the_watchdog_drums_and_stops_on_sigterm(small_m
     try:
         assert notes.wait_for("READY=1", 90), log.read_text()[-3000:]
         ready_at = next(t for t, m in notes.got if m == "READY=1")
-        time.sleep(1.0)
-        pings = [t for t, m in notes.got if m == "WATCHDOG=1" and ready_at < t < ready_at + 1.0]
-        assert len(pings) >= 10  # every tick at 15 Hz
+
+        def pings() -> list[float]:  # in the second after READY
+            return [t for t, m in notes.got if m == "WATCHDOG=1" and ready_at < t < ready_at + 1.0]
+
+        wait_for(lambda: len(pings()) >= 10 or time.monotonic() > ready_at + 1.5, 5.0)
+        assert len(pings()) >= 10  # every tick at 15 Hz
         control: list[dict] = []
         zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT}",))
         with zenoh.open(session_config(zcfg, client=True)) as s:
             sub = s.declare_subscriber("dtxd/sim/control", lambda m: control.append(json.loads(m.payload.to_bytes())))
-            time.sleep(2.0)
+            # 12 ticks and a Constant hit in the horizon (one every 2 s)
+            wait_for(lambda: len(control) >= 12 and any(max(m["target"]) == 1.0 for m in control), 30.0)
             sub.undeclare()
         # 15 Hz on the deadline clock: every period is either a tick or a counted overrun.
         periods = (control[-1]["tick"] - control[0]["tick"]) + (control[-1]["overruns"] - control[0]["overruns"])
@@ -82,7 +86,8 @@ def test_ctrl_c_on_dtxd_sim_stops_it_cleanly_with_the_torque_off(small_model: Pa
     proc = _start_sim(cfg, notes, log, start_new_session=True)
     try:
         assert notes.wait_for("READY=1", 90), log.read_text()[-3000:]
-        time.sleep(1.0)
+        # A second of control first: a watchdog ping a tick, 15 of them.
+        assert wait_for(lambda: sum(m == "WATCHDOG=1" for _, m in notes.got) >= 15, 30.0), log.read_text()[-3000:]
         os.killpg(proc.pid, signal.SIGINT)
         assert proc.wait(timeout=20) == 0
     finally:
@@ -98,12 +103,12 @@ def test_ctrl_c_on_dtxd_sim_stops_it_cleanly_with_the_torque_off(small_model: Pa
 
 
 def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_model: Path, tmp_path: Path) -> None:
-    # A real optimisation made slow by its settings: 2000 candidates over 60 steps, every tick
+    # A real optimisation made slow by its settings: 1000 candidates (the most allowed) over 60 steps, every tick
     # (the paper's planner: the ready posture would not plan without a target).
     cfg = tmp_path / "slow.toml"
     port = PORT_1
     cfg.write_text(
-        f'[daemon]\nmodel = "{small_model}"\npattern = "off"\n[control]\nT_control = 60\nN1 = 2000\nN2 = 2000\n'
+        f'[daemon]\nmodel = "{small_model}"\npattern = "off"\n[control]\nT_control = 60\nN1 = 1000\nN2 = 1000\n'
         '[planner]\npreset = "paper"\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
     )
@@ -127,11 +132,10 @@ def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_mo
             try:
                 with zenoh.open(session_config(zcfg, client=True)) as s:
                     sub = s.declare_subscriber("dtxd/sim/control", planned)
-                    while time.monotonic() < deadline and len(seen) < 4:
-                        time.sleep(0.1)
+                    wait_for(lambda: len(seen) >= 4, max(0.0, deadline - time.monotonic()))
                     sub.undeclare()
             except zenoh.ZError:  # not listening yet
-                time.sleep(0.5)
+                time.sleep(0.5)  # the pause between tries to connect: a poll interval
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)

@@ -72,11 +72,22 @@ def _transact(fd: int, packet: bytes, replies: int = 1, timeout: float = 0.5) ->
     return got
 
 
+def _read(fd: int, n: int, timeout: float = 2.0) -> bytes:
+    """What comes on `fd` until `n` bytes have (or `timeout` s pass), with whatever else came with them."""
+    got = b""
+    deadline = time.monotonic() + timeout
+    while len(got) < n and (left := deadline - time.monotonic()) > 0:
+        if select.select([fd], [], [], left)[0]:
+            got += os.read(fd, 64)
+    return got
+
+
 def test_ping_reply_is_byte_exact(raw_bus) -> None:
     _, fd = raw_bus
     os.write(fd, p.instruction_packet(1, p.PING))
-    time.sleep(0.05)
-    assert os.read(fd, 64) == p.status_packet(1, 0, bytes([0x06, 0x04, 48]))
+    reply = p.status_packet(1, 0, bytes([0x06, 0x04, 48]))
+    assert _read(fd, len(reply)) == reply
+    assert not select.select([fd], [], [], 0)[0]  # and nothing after it
 
 
 def test_read_write_and_the_access_rules(raw_bus) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -16,6 +16,7 @@ from drivers.mic import DRIFT_WINDOW, MAX_DRIFT, AudioBlock, MicConfig, MicDrive
 from dtxd.perception.sound import band_peak
 from sim.mic_twin import MicTwin
 from sim.world import World
+from tests.support.loopback import wait_for
 
 FS = 48_000
 BLOCK = MicConfig().block_size
@@ -37,14 +38,11 @@ def mic(twin: MicTwin) -> Iterator[MicDriver]:
     d.close()
 
 
-def _until(cond: Callable[[], bool], timeout: float = 2.0) -> bool:
-    """Poll `cond` until it holds or `timeout` s pass; returns whether it held."""
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            return False
-        time.sleep(0.005)
-    return True
+def _delivered(twin: MicTwin, mic: MicDriver, written: int) -> bool:
+    """Until the driver holds the last of the `written` world samples: through the FIFO and PortAudio."""
+    assert wait_for(lambda: twin.pending == 0)  # the twin's ADC has captured them all
+    last = twin.capture_time(written - 1)
+    return wait_for(lambda: mic.window(last, 1).age == 0.0)
 
 
 def _closes_promptly(d: MicDriver, timeout: float = 5.0) -> bool:
@@ -85,14 +83,15 @@ def test_a_strike_reaches_the_driver_in_band_on_time(twin: MicTwin, mic: MicDriv
     world = World(seed=0)
     world.reset(angle=(-0.3, 0.0), velocity=(3.0, 0.0))
     period = 1.0 / world.params.control_rate
-    start = time.monotonic()
+    start, written = time.monotonic(), 0
     for k in range(8):  # the strike comes at about 0.14 s; the rest is its decay
         world.step((0.0, 0.0))
-        twin.write(world.pull_audio())
-        time.sleep(max(0.0, start + (k + 1) * period - time.monotonic()))
+        audio = world.pull_audio()
+        twin.write(audio)
+        written += len(audio)
+        time.sleep(max(0.0, start + (k + 1) * period - time.monotonic()))  # the feed's pace: one period a step
     world.close()
-    assert _until(lambda: twin.pending == 0)
-    time.sleep(0.05)  # the last chunks through the FIFO and PortAudio
+    assert _delivered(twin, mic, written)
 
     strike = round(world.impacts[0].time * FS)
     t_hit = twin.capture_time(strike)  # when the twin's ADC captured the strike, host clock
@@ -121,8 +120,7 @@ def test_blocks_carry_contiguous_indices_and_adc_time(twin: MicTwin, mic: MicDri
     mic.activate()
     ramp = (np.arange(FS // 5, dtype=np.float32) + 1) / FS  # 0.2 s, every value distinct
     twin.write(ramp)
-    assert _until(lambda: twin.pending == 0)
-    time.sleep(0.05)
+    assert _delivered(twin, mic, ramp.size)
     mic.deactivate()
     blocks = [s.value for s in got]
     assert all(isinstance(b, AudioBlock) and b.samples.dtype == np.float32 for b in blocks)
@@ -142,7 +140,7 @@ def test_window_reports_age_and_missing_samples(twin: MicTwin, mic: MicDriver) -
     empty = mic.window(time.monotonic(), 100)  # configured, not started: nothing received
     assert empty.missing == 100 and empty.age == float("inf")
     mic.activate()
-    assert _until(lambda: mic.samples >= 10 * BLOCK)
+    assert wait_for(lambda: mic.samples >= 10 * BLOCK)
     now = time.monotonic()
     ahead = mic.window(now + 1.0, BLOCK)
     assert 0.9 < ahead.age < 1.1 and ahead.missing == 0
@@ -163,13 +161,13 @@ def test_a_stalled_callback_loses_audio_and_the_gap_is_counted(
         # Stalls PortAudio's thread: the twin's ADC keeps going and overruns, as a sound card would.
         if sample.seq == 20:
             dropped_before.append(twin.dropped)
-            time.sleep(0.5)
+            time.sleep(0.5)  # the stall under test, a duration
 
     mic.add_listener(stall)
     caplog.set_level(logging.WARNING, logger="drivers.mic")
     mic.configure()
     mic.activate()
-    assert _until(lambda: mic.gaps > 0, timeout=3.0)
+    assert wait_for(lambda: mic.gaps > 0)
     assert twin.dropped - dropped_before[0] > 0.3 * FS  # 0.5 s stalled, 0.1 s of it waited in the FIFO
 
     def accounted() -> bool:
@@ -178,9 +176,9 @@ def test_a_stalled_callback_loses_audio_and_the_gap_is_counted(
         # later, and one under gap_tolerance (20 ms) it does not see at all.
         return abs(mic.lost_samples - (twin.dropped - dropped_before[0])) <= BLOCK * (mic.gaps + 1)
 
-    assert _until(accounted)
+    assert wait_for(accounted, 2.0)
     # PortAudio's thread logs just after counting.
-    assert _until(
+    assert wait_for(
         lambda: any("gap of about" in r.getMessage() and twin.device_name in r.getMessage() for r in caplog.records)
     )
     assert mic.state is State.ACTIVE  # a gap is counted, not fatal
@@ -224,16 +222,16 @@ def test_close_is_safe_from_every_state(twin: MicTwin) -> None:
     active.add_listener(lambda s: firsts.append(s.value.first_index))
     active.configure()
     active.activate()
-    assert _until(lambda: active.blocks > 3)
+    assert wait_for(lambda: active.blocks > 3)
     active.deactivate()
     stopped_at, blocks = active.samples, active.blocks
     active.activate()  # a restart goes on counting: indices are never reused
-    assert _until(lambda: active.blocks > blocks + 3)
+    assert wait_for(lambda: active.blocks > blocks + 3)
     got = list(firsts)  # PortAudio's thread goes on appending
     assert stopped_at in got and got == [k * BLOCK for k in range(len(got))]
     assert _closes_promptly(active)
     blocks = active.blocks
-    time.sleep(0.05)
+    time.sleep(0.05)  # five block periods, in which a live stream would deliver: nothing may come
     assert active.blocks == blocks  # the stream is gone
 
 
@@ -241,9 +239,9 @@ def test_a_twin_closed_under_an_active_driver_puts_it_in_error(twin: MicTwin, mi
     """Closing the twin first makes the driver fail loudly instead of reading garbage."""
     mic.configure()
     mic.activate()
-    assert _until(lambda: mic.blocks > 3)
+    assert wait_for(lambda: mic.blocks > 3)
     twin.close()  # the wrong order: the FIFO hits end of file and PortAudio reads garbage at full speed
-    assert _until(lambda: mic.state is State.ERROR)
+    assert wait_for(lambda: mic.state is State.ERROR)
     assert "ahead of real time" in (mic.error or "")
     assert _closes_promptly(mic)
 
@@ -253,6 +251,6 @@ def test_a_block_size_the_twin_cannot_serve_fails_loudly(twin: MicTwin) -> None:
     d = MicDriver(MicConfig(device=twin.device_name, block_size=2 * BLOCK))
     d.configure()
     d.activate()
-    assert _until(lambda: d.state is State.ERROR)
+    assert wait_for(lambda: d.state is State.ERROR)
     assert "block_size must divide" in (d.error or "")
     assert _closes_promptly(d)

@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -23,7 +24,8 @@ from dtxd.control.timeline import MAX_PENDING
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.transport import session_config
-from tests.support.loopback import free_port
+from tests.support.daemon import wait_ticks
+from tests.support.loopback import free_port, wait_for, wait_subscribed
 from tests.support.notify import Notifications
 
 PORT = free_port()  # one style of port picking: the OS's free loopback port
@@ -62,11 +64,11 @@ def test_the_units_command_line_starts_and_an_estop_survives_a_crash(small_model
         proc.wait(timeout=10)
         notes.got.clear()
         proc = _start(_exec_start(cfg), notes, log, state)
-        time.sleep(0.5)
+        wait_for(lambda: request(zcfg, "sim", "status", None)["mode"] == "estop")  # from its first tick on
         st = request(zcfg, "sim", "status", None)
         assert st["estop"] is True and st["mode"] == "estop"
         assert request(zcfg, "sim", "cmd/estop", {"estop": False})["estop"] is False
-        time.sleep(0.5)
+        wait_for(lambda: request(zcfg, "sim", "status", None)["mode"] == "run")
         assert request(zcfg, "sim", "status", None)["mode"] == "run"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0
@@ -94,11 +96,12 @@ def _hits(first: float, n: int) -> bytes:
     return json.dumps({"v": 1, "hits": [{"volume": 1.0, "in": first + 0.1 * i} for i in range(n)]}).encode()
 
 
-def _collect(zcfg: ZenohConfig, key: str, seconds: float) -> list[bytes]:
-    got: list[bytes] = []
+def _collect(zcfg: ZenohConfig, key: str, until: Callable[[list[dict]], bool], seconds: float = 15.0) -> list[dict]:
+    """The documents on `key` until `until` holds of them, or `seconds` pass."""
+    got: list[dict] = []
     with zenoh.open(session_config(zcfg, client=True)) as s:
-        sub = s.declare_subscriber(key, lambda smp: got.append(smp.payload.to_bytes()))
-        time.sleep(seconds)
+        sub = s.declare_subscriber(key, lambda smp: got.append(json.loads(smp.payload.to_bytes())))
+        wait_for(lambda: until(got), seconds)
         sub.undeclare()
     return got
 
@@ -108,17 +111,23 @@ def test_a_full_schedule_refuses_whole_batches_and_the_control_task_goes_on(daem
     with zenoh.open(session_config(zcfg, client=True)) as s:
         for batch in range(MAX_PENDING // 64):
             s.put("dtxd/sim/cmd/target", _hits(100.0 + 7 * batch, 64))
-        deadline = time.monotonic() + 20
-        while daemon.status()["pending_targets"] < (MAX_PENDING // 64) * 64 and time.monotonic() < deadline:
-            time.sleep(0.1)
+        wait_for(lambda: daemon.status()["pending_targets"] >= (MAX_PENDING // 64) * 64, 20)
         pending = daemon.status()["pending_targets"]
         replies = list(s.get("dtxd/sim/cmd/target", payload=_hits(50.0, 64), timeout=3.0))
     assert len(replies) == 1 and replies[0].err is not None
     assert "the schedule is full" in json.loads(replies[0].err.payload.to_bytes())["error"]
     assert daemon.status()["pending_targets"] <= pending + 1  # nothing of the batch; at most a pattern hit
-    control = [json.loads(m) for m in _collect(zcfg, "dtxd/sim/control", 2.5)]
+    # Until the Constant pattern's next hit (one every 2 s) is in the horizon.
+    control = _collect(zcfg, "dtxd/sim/control", lambda got: any(max(m["target"]) == 1.0 for m in got))
     assert any(max(m["target"]) == 1.0 for m in control)  # the Constant pattern still schedules its hits
     assert daemon.mode == "run"
+
+
+CAMERA = {"dtxd/sim/view/camera"}
+
+
+def _keys(got: list[tuple[str, bytes, bytes | None]]) -> set[str]:
+    return {k for k, _, _ in got}
 
 
 def test_every_telemetry_payload_is_strict_json_with_the_schema_version(daemon) -> None:
@@ -131,7 +140,8 @@ def test_every_telemetry_payload_is_strict_json_with_the_schema_version(daemon) 
             "dtxd/sim/**",
             lambda m: got.append((str(m.key_expr), m.payload.to_bytes(), m.attachment and m.attachment.to_bytes())),
         )
-        time.sleep(4.5)  # two Constant hits at least
+        # Two Constant hits at least (one every 2 s), and the camera's frames beside them.
+        wait_for(lambda: sum(k == "dtxd/sim/event/hit" for k, _, _ in got) >= 2 and _keys(got) >= CAMERA, 10.0)
         sub.undeclare()
     camera = [(p, a) for k, p, a in got if k == "dtxd/sim/view/camera"]
     assert camera and all(p[:2] == b"\xff\xd8" for p, _ in camera)  # a JPEG by design, its metadata beside it
@@ -156,12 +166,12 @@ def test_a_failing_servo_bus_is_published_every_tick_and_its_restart_counted(dae
                 "dtxd/sim/state", lambda m: states.append((time.monotonic(), json.loads(m.payload.to_bytes())))
             ),
         ]
-        time.sleep(0.5)
+        assert wait_subscribed(daemon.bridge, "error", "state")
         daemon.devices.twins.bus.faults.drop = 40  # every reply lost, then the bus answers again
-        deadline = time.monotonic() + 15
-        while daemon.counters["restarts"] == restarts and time.monotonic() < deadline:
-            time.sleep(0.1)
-        time.sleep(1.0)
+        wait_for(lambda: daemon.counters["restarts"] > restarts, 15)
+        # Back in run, with the bus's error published, and a few ticks of run after.
+        wait_for(lambda: daemon.mode == "run" and any(e["source"] == daemon.devices.bus.name for e in errors))
+        wait_ticks(daemon, 5)
         for sub in subs:
             sub.undeclare()
     in_error = [(t, d) for t, d in states if d["mode"] == "error"]
@@ -174,18 +184,15 @@ def test_a_failing_servo_bus_is_published_every_tick_and_its_restart_counted(dae
 
 
 def test_torque_turned_off_under_the_daemon_holds_the_arm_until_a_person_clears(daemon) -> None:
-    zcfg = daemon.cfg.zenoh
+    zcfg, restarts = daemon.cfg.zenoh, daemon.counters["restarts"]
     for i in daemon.cfg.xm430.ids:
         daemon.devices.twins.bus.servo(i).set("torque_enable", 0)  # as another program on the bus would
-    deadline = time.monotonic() + 10
-    while daemon.mode != "estop" and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: daemon.mode == "estop")
     st = request(zcfg, "sim", "status", None)
     assert st["mode"] == "estop" and st["estop"] is True
-    time.sleep(1.0)
-    assert daemon.mode == "estop"  # the bus restarted, yet nothing moves before the clear
+    assert wait_for(lambda: daemon.counters["restarts"] > restarts, 15)  # the bus restarted ...
+    assert wait_ticks(daemon, 5)
+    assert daemon.mode == "estop"  # ... yet nothing moves before the clear
     request(zcfg, "sim", "cmd/estop", {"estop": False})
-    deadline = time.monotonic() + 10
-    while daemon.mode != "run" and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: daemon.mode == "run")
     assert daemon.mode == "run"

@@ -16,7 +16,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +32,7 @@ from dtxd.dtxnet.model import DTXNet, DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig, TrainResult
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
+from tests.support.loopback import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 TARGET = np.array([0, 0, 1.0, 0, 0, 0, 0, 0])
@@ -242,9 +242,7 @@ def test_collect_stops_cleanly_on_a_signal(tmp_path: Path, sig: signal.Signals) 
     with (tmp_path / "collect.log").open("w+") as log:
         proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=log, text=True)
         try:
-            deadline = time.monotonic() + 45
-            while _n_steps(out) < 30 and time.monotonic() < deadline and proc.poll() is None:
-                time.sleep(0.2)
+            wait_for(lambda: _n_steps(out) >= 30 or proc.poll() is not None, 45)
             flushed = _n_steps(out)
             assert flushed >= 30 and proc.poll() is None, f"rc {proc.poll()}: {(tmp_path / 'collect.log').read_text()}"
             assert list(tmp.glob("dtxd-mic-*")), "the mic twin's temporary directory should exist while it runs"

@@ -26,7 +26,7 @@ from dtxd.config import ZenohConfig
 from dtxd.daemon.bridge import Bridge
 from dtxd.transport import session_config
 from dtxd.wire import dumps, parse_estop, parse_pattern, parse_target
-from tests.support.loopback import free_port, wait_for
+from tests.support.loopback import free_port, wait_for, wait_routed, wait_subscribed
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
 TIMEOUT = 3.0
@@ -147,11 +147,11 @@ def test_watch_prints_only_lines_it_formats_and_ends_when_the_daemon_goes(served
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
     assert wait_for(lambda: "watching dtxd/sim" in out.getvalue())
-    time.sleep(0.5)  # the client's subscriptions reach the bridge
+    assert wait_subscribed(served.bridge, "control", "event/hit")  # the client's subscriptions reach the bridge
     for k in range(5):
         served.bridge.publish("state", _state(k))
         served.bridge.publish("control", _control(k))
-        time.sleep(0.02)
+        time.sleep(0.02)  # a daemon's ticks come apart: the feed's pace, not a wait
     served.bridge.publish("event/hit", {"time": time.time(), "volume": 1.25, "band_peak": 0.3, "tick": 4})
     assert wait_for(lambda: out.getvalue().count("\ntick ") == 5 and "HIT volume 1.25" in out.getvalue())
 
@@ -256,7 +256,7 @@ def test_a_deeply_nested_command_is_refused_by_name(served) -> None:
     errors: list[dict] = []
     with served.client() as s:
         s.declare_subscriber("dtxd/sim/error", lambda smp: errors.append(_strict(smp.payload.to_bytes())))
-        time.sleep(0.3)
+        assert wait_subscribed(served.bridge, "error") and wait_routed(s, "dtxd/sim/cmd/target")
         (reply,) = list(s.get("dtxd/sim/cmd/target", payload=DEEP, timeout=TIMEOUT))
         assert reply.err is not None
         assert "nests too deeply" in _strict(reply.err.payload.to_bytes())["error"]
@@ -291,7 +291,7 @@ def test_a_handler_that_fails_on_every_command_logs_one_traceback(loop, caplog) 
     n = 300
     try:
         with served.client() as s:
-            time.sleep(0.3)
+            assert wait_routed(s, "dtxd/sim/cmd/target")
             for _ in range(n):
                 s.put("dtxd/sim/cmd/target", b"{}", congestion_control=zenoh.CongestionControl.BLOCK)
             (reply,) = list(s.get("dtxd/sim/cmd/target", payload=b"{}", timeout=TIMEOUT))
@@ -311,7 +311,7 @@ def test_a_flood_of_bad_puts_is_counted_and_published_but_logged_once_a_second(s
     n, errors = 5000, []
     with served.client() as s:
         s.declare_subscriber("dtxd/sim/error", lambda smp: errors.append(smp.payload.to_bytes()))
-        time.sleep(0.3)
+        assert wait_subscribed(served.bridge, "error") and wait_routed(s, "dtxd/sim/cmd/target")
         started = time.monotonic()
         for _ in range(n):
             s.put(
@@ -346,7 +346,7 @@ def test_every_payload_on_every_key_is_strict_json_with_schema_1(served) -> None
         s.declare_subscriber(
             "dtxd/sim/**", lambda smp: got.setdefault(str(smp.key_expr), []).append(smp.payload.to_bytes())
         )
-        time.sleep(0.5)
+        assert wait_subscribed(served.bridge, "state", "control", "event/hit", "error")
         for k in range(3):
             served.bridge.publish("state", {**_state(k), "o": nan, "band_peak": float("inf")})
             served.bridge.publish("control", {**_control(k), "predicted": [nan] * 8, "loss": nan})

@@ -76,7 +76,9 @@ def test_watch_and_view_say_so_and_exit_2_when_the_daemon_is_killed(daemon, tmp_
     try:
         assert wait_for(lambda: out.read_text().count("\ntick ") >= 5, 60), out.read_text()
         assert wait_for(lambda: "viewing dtxd/sim" in (tmp_path / "view.out").read_text(), 60)
-        time.sleep(2.0)
+        # The view, subscribed before it said so, records the ticks that watch shows from now on: 25 more.
+        seen = out.read_text().count("\ntick ")
+        assert wait_for(lambda: out.read_text().count("\ntick ") >= seen + 25, 60), out.read_text()
         os.kill(proc.pid, signal.SIGKILL)  # no clean exit: its Zenoh link just drops, no token is withdrawn
         killed = time.monotonic()
         assert watch.wait(timeout=15) == 2 and view.wait(timeout=15) == 2

@@ -36,7 +36,7 @@ class FakeBridge:
             self.sent.append((name, json.loads(json.dumps(doc))))
 
     def publish_bytes(self, name: str, payload: bytes, attachment: bytes) -> None:
-        time.sleep(self.delay)
+        time.sleep(self.delay)  # the slow link under test
         with self.lock:
             self.sent.append((name, (payload, json.loads(attachment))))
 
@@ -67,7 +67,7 @@ def test_a_slow_viewer_never_holds_up_the_control_loop() -> None:
             started = time.perf_counter()
             feed(rec, obs)
             took.append(time.perf_counter() - started)
-            time.sleep(1 / 30)
+            time.sleep(1 / 30)  # the ticks' pace, 30 Hz
         assert max(took) < 0.005  # the listener only fills a slot
         assert feed.dropped > 10  # the frames the slow link could not take were dropped, newest kept
     assert 1 <= len(bridge.on(CAMERA)) <= 8
@@ -78,7 +78,7 @@ def test_the_rate_cap_holds_at_the_rate_asked() -> None:
     with ViewFeed(bridge, ViewConfig(rate=5)) as feed:
         for k in range(30):  # 2 s of 15 Hz ticks
             feed(*_tick(k))
-            time.sleep(1 / 15)
+            time.sleep(1 / 15)  # the ticks' pace, 15 Hz
         assert wait_for(lambda: len(bridge.on(DTXNET)) == feed.published)
     assert 9 <= len(bridge.on(CAMERA)) <= 12  # 5 Hz for 2 s, and the first comes at once
 
@@ -88,7 +88,7 @@ def test_nothing_is_encoded_or_sent_while_no_one_subscribes() -> None:
     with ViewFeed(bridge, ViewConfig(rate=15)) as feed:
         for k in range(5):
             feed(*_tick(k))
-        time.sleep(0.2)
+        time.sleep(0.2)  # three ticks' time in which nothing may be sent: a duration, not a wait
     assert bridge.sent == [] and feed.published == 0
 
 

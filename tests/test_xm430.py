@@ -18,6 +18,7 @@ from sim.dxl_bus import DxlBusTwin
 from sim.params import WorldParams
 from sim.rig import BusPhysics
 from sim.world import World
+from tests.support.loopback import wait_for
 
 KT, UNIT = 3.0 / 2.3, 2.69e-3
 
@@ -59,7 +60,7 @@ def test_activation_sets_current_mode_watchdog_and_torque(bus, driver) -> None:
 
 
 def test_the_first_command_arms_the_watchdog_and_a_slow_start_does_not_expire_it(bus, driver) -> None:
-    time.sleep(0.6)  # longer than the 500 ms watchdog: a daemon waiting for its camera
+    time.sleep(0.6)  # the silence under test, longer than the 500 ms watchdog: a daemon waiting for its camera
     driver.read()  # no WatchdogExpired
     driver.write((0.0, 0.0))
     _flush(driver)
@@ -102,7 +103,7 @@ def test_samples_carry_host_and_servo_time(driver) -> None:
     got = []
     driver.add_listener(got.append)
     driver.read()
-    time.sleep(0.05)
+    time.sleep(0.05)  # the time between the reads that the servos' tick must measure
     driver.read()
     assert [s.seq for s in got] == [0, 1]
     assert got[1].host_time > got[0].host_time
@@ -178,13 +179,10 @@ def test_the_watchdog_stops_a_servo_whose_master_fell_silent(bus, physics) -> No
         driver.write((0.2, 0.2))
         _flush(driver)
         assert np.all(bus.torques(np.zeros(2), 0.001) > 0.1)
-        time.sleep(0.3)
-        assert bus.servo(1).get("bus_watchdog") == 0xFF
-        # The twin's servos drop their torque on their own next update after the expiry; a loaded
-        # machine (a CI run) has seen that land after the 0.3 s, so allow it up to a second more.
-        deadline = time.monotonic() + 1.0
-        while np.any(bus.torques(np.zeros(2), 0.001) != 0.0) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        # 100 ms of silence expire it; a loaded machine (a CI run) is late, so the waits are generous.
+        assert wait_for(lambda: bus.servo(1).get("bus_watchdog") == 0xFF, 2.0)
+        # The twin's servos drop their torque on their own next update after the expiry.
+        assert wait_for(lambda: np.all(bus.torques(np.zeros(2), 0.001) == 0.0), 2.0)
         np.testing.assert_allclose(bus.torques(np.zeros(2), 0.001), 0.0)
         with pytest.raises(WatchdogExpired, match=r"servos \[1, 2\] .*100 ms"):
             driver.read()  # the expiry is seen in the cycle's own read

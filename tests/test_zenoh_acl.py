@@ -11,7 +11,6 @@ import concurrent.futures
 import io
 import json
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from dtxd.config import ZenohConfig
 from dtxd.daemon.bridge import Bridge
 from dtxd.transport import session_config
 from dtxd.wire import dumps, parse_pattern, parse_target
-from tests.support.loopback import free_port, wait_for
+from tests.support.loopback import answered, free_port, wait_for, wait_subscribed
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
 USERS = {"operator": "op-secret", "viewer": "view-secret", "dtxd": "daemon-secret"}
@@ -99,12 +98,15 @@ def _client(cfg: ZenohConfig, user: str, password: str) -> zenoh.Session:
 
 
 def _put_and_watch(session: zenoh.Session, payload: bytes) -> int:
-    """Put a command, and count the telemetry messages seen in the meantime."""
+    """Put a command, and count the telemetry messages seen meanwhile (more than 5 ends the wait).
+
+    The put has been handled (or dropped by the ACL) once the status get after it is answered.
+    """
     seen = []
     sub = session.declare_subscriber("dtxd/sim/state", lambda sample: seen.append(1))
-    time.sleep(0.5)
     session.put("dtxd/sim/cmd/target", payload)
-    time.sleep(0.5)
+    assert answered(session, "dtxd/sim/status")
+    wait_for(lambda: len(seen) > 5)
     sub.undeclare()
     return len(seen)
 
@@ -134,14 +136,20 @@ def _impostor(session: zenoh.Session) -> list[object]:
     status = session.declare_queryable(
         "dtxd/fake/status", lambda q: q.reply("dtxd/fake/status", b'{"v": 1, "fake": true}')
     )
-    time.sleep(0.5)
+    assert answered(session, "dtxd/sim/status")  # the token and the queryable are through the router (or refused)
     for name in TELEMETRY:
         session.put(f"dtxd/sim/{name}", b'{"v": 1, "fake": true}')
+    assert answered(session, "dtxd/sim/status")  # ... and these puts forwarded to the other client (or dropped)
     return [token, status]
 
 
-def _seen_by_another_client(cfg: ZenohConfig, act: Callable[[], object]) -> tuple[list[bytes], list[str], list[str]]:
-    """What a second viewer sees while `act` runs: the fake payloads, the daemons alive, the status replies."""
+def _seen_by_another_client(
+    cfg: ZenohConfig, bridge: Bridge, act: Callable[[], object]
+) -> tuple[list[bytes], list[str], list[str]]:
+    """What a second viewer sees while `act` runs: the fake payloads, the daemons alive, the status replies.
+
+    `act` returns once what it sent is through the router (`answered`): the viewer's gets come after.
+    """
     fakes: list[bytes] = []
     with _client(cfg, "viewer", USERS["viewer"]) as watcher:
 
@@ -151,9 +159,8 @@ def _seen_by_another_client(cfg: ZenohConfig, act: Callable[[], object]) -> tupl
 
         for name in TELEMETRY:  # key by key: the ACL lets no one subscribe to more (dtxd/** is denied)
             watcher.declare_subscriber(f"dtxd/sim/{name}", keep)
-        time.sleep(0.5)
+        assert wait_subscribed(bridge, *TELEMETRY)  # the router (the daemon's session) knows them
         held = act()
-        time.sleep(0.5)
         alive = sorted(str(r.ok.key_expr) for r in watcher.liveliness().get("dtxd/*/alive", timeout=2.0) if r.ok)
         status = sorted(str(r.ok.key_expr) for r in watcher.get("dtxd/*/status", timeout=2.0) if r.ok)
         del held
@@ -163,7 +170,7 @@ def _seen_by_another_client(cfg: ZenohConfig, act: Callable[[], object]) -> tupl
 def test_a_viewer_cannot_publish_telemetry_nor_pose_as_a_daemon(daemon_side) -> None:
     cfg, received, bridge = daemon_side
     with _client(cfg, "viewer", USERS["viewer"]) as viewer:
-        fakes, alive, status = _seen_by_another_client(cfg, lambda: _impostor(viewer))
+        fakes, alive, status = _seen_by_another_client(cfg, bridge, lambda: _impostor(viewer))
     assert fakes == []  # every put dropped by the ACL
     assert alive == ["dtxd/sim/alive"]  # its token was not declared
     assert status == ["dtxd/sim/status"]  # nor its queryable
@@ -172,9 +179,9 @@ def test_a_viewer_cannot_publish_telemetry_nor_pose_as_a_daemon(daemon_side) -> 
 
 def test_the_daemons_user_may_publish_telemetry_and_declare_liveliness(daemon_side) -> None:
     """The rule that denies viewers is not a deny-all: user dtxd (a daemon joining this one) may."""
-    cfg, _, _ = daemon_side
+    cfg, _, bridge = daemon_side
     with _client(cfg, "dtxd", USERS["dtxd"]) as daemon:
-        fakes, alive, status = _seen_by_another_client(cfg, lambda: _impostor(daemon))
+        fakes, alive, status = _seen_by_another_client(cfg, bridge, lambda: _impostor(daemon))
     assert len(fakes) >= len(TELEMETRY)
     assert alive == ["dtxd/fake/alive", "dtxd/sim/alive"]
     assert status == ["dtxd/fake/status", "dtxd/sim/status"]

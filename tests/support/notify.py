@@ -8,6 +8,8 @@ import tempfile
 import threading
 import time
 
+from tests.support.loopback import wait_for
+
 
 class Notifications:
     """A listening NOTIFY_SOCKET, drained by a thread as systemd drains it."""
@@ -31,12 +33,8 @@ class Notifications:
             self.got += [(time.monotonic(), m) for m in data.split("\n") if m]
 
     def wait_for(self, message: str, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if any(m == message for _, m in self.got):
-                return True
-            time.sleep(0.1)
-        return False
+        """Until `message` has come (True), or `timeout` s pass (False)."""
+        return wait_for(lambda: any(m == message for _, m in self.got), timeout)
 
     def close(self) -> None:
         self._stop.set()
