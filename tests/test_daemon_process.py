@@ -144,19 +144,3 @@ def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_mo
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(seen)]
     assert min(gaps) > 0.8 / 15  # it skips ahead and never bursts to catch up
     assert all(m["slack_ms"] < 0 for _, m in seen[1:])
-
-
-def test_the_unit_file_verifies(tmp_path: Path) -> None:
-    import shutil
-
-    analyze = shutil.which("systemd-analyze")
-    if analyze is None:
-        pytest.skip("systemd-analyze is not installed")
-    unit = (Path(__file__).parents[1] / "systemd" / "dtxd.service").read_text()
-    # The unit names /opt/dtxd; verify it against this checkout's dtxd instead.
-    exe = Path(sys.executable).with_name("dtxd")
-    local = tmp_path / "dtxd.service"
-    local.write_text(unit.replace("/opt/dtxd/.venv/bin/dtxd", str(exe)))
-    out = subprocess.run([analyze, "verify", str(local)], capture_output=True, text=True)
-    problems = [line for line in (out.stdout + out.stderr).splitlines() if "dtxd.service" in line]
-    assert not problems, problems

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from dtxd import install
 from dtxd.clients.client import request
 from dtxd.config import Config, DaemonConfig, ZenohConfig
 from dtxd.control.timeline import MAX_PENDING
@@ -30,16 +31,14 @@ from tests.support.notify import Notifications
 
 PORT = free_port()  # one style of port picking: the OS's free loopback port
 PORT_1 = free_port()
-UNIT = Path(__file__).parents[1] / "systemd" / "dtxd.service"
 
 
 def _exec_start(config: Path) -> list[str]:
-    """The unit's ExecStart, with only the binary and the config path swapped for this checkout's, plus --sim."""
-    line = next(ln for ln in UNIT.read_text().splitlines() if ln.startswith("ExecStart="))
+    """The ExecStart of the unit `dtxd service install --config CONFIG` writes for this venv, plus --sim."""
+    unit = install.unit(install.Service(config=str(config)))
+    line = next(ln for ln in unit.splitlines() if ln.startswith("ExecStart="))
     argv = shlex.split(line.removeprefix("ExecStart="))
-    assert argv[0] == "/opt/dtxd/.venv/bin/dtxd" and "/etc/dtxd/dtxd.toml" in argv
-    argv[0] = str(Path(sys.executable).with_name("dtxd"))
-    argv[argv.index("/etc/dtxd/dtxd.toml")] = str(config)
+    assert argv[0] == str(Path(sys.executable).with_name("dtxd")) and str(config) in argv
     return [*argv, "--sim"]
 
 

@@ -319,14 +319,20 @@ def test_a_flood_of_bad_puts_is_counted_and_published_but_logged_once_a_second(s
                 b'{"v": 1, "volume": 9, "in": 1}',
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
-        assert wait_for(lambda: served.bridge.rejected == n, 30)
+        # Bounded (issue 23): what the bridge's queue cannot hold is dropped unread, and counted.
+        assert wait_for(lambda: served.bridge.rejected + served.bridge.dropped == n, 30)
+        assert wait_for(lambda: served.bridge.waiting == 0, 10)
         took = time.monotonic() - started
-        assert wait_for(lambda: len(errors) == n, 10), f"{len(errors)} of {n} rejections published on error"
-        # The last summary comes a second after the flood at most.
-        assert wait_for(lambda: _accounted(_lines(caplog), "dropped a bad put", r"dropped ([\d,]+) more") == n, 3)
+        rejected, dropped = served.bridge.rejected, served.bridge.dropped
+        assert rejected > 0 and dropped > 0
+        # Every refusal is published on error (and once a second, a message of what was dropped).
+        assert wait_for(lambda: len(errors) >= rejected, 10), f"{len(errors)} of {rejected} rejections published"
+        # The last summaries come a second after the flood at most.
+        summed = lambda first, more: _accounted(_lines(caplog), first, more)  # noqa: E731
+        assert wait_for(lambda: summed("dropped a bad put", r"dropped ([\d,]+) more") == rejected, 3)
+        assert wait_for(lambda: summed("\0", r"dropped ([\d,]+) commands on") == dropped, 3)
     records = _lines(caplog)
-    assert len(records) <= 2 + took / bridge_mod.LOG_EVERY, [r.getMessage() for r in records]
-    assert re.search(r"dropped [\d,]+ more bad puts on dtxd/sim/cmd/target in the last \d", records[-1].getMessage())
+    assert len(records) <= 2 * (2 + took / bridge_mod.LOG_EVERY), [r.getMessage() for r in records]
     assert served.bridge.accepted == 0 and served.done == []
 
 

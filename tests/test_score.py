@@ -67,10 +67,10 @@ def test_velocity_maps_onto_the_volume_range_linearly_by_default() -> None:
 def test_not_a_midi_file_and_a_file_without_notes_are_named(tmp_path: Path) -> None:
     text = tmp_path / "notes.txt"
     text.write_text("not a score\n")
-    with pytest.raises(ScoreError, match="notes.txt is not a Standard MIDI File"):
+    with pytest.raises(ScoreError, match=r"notes\.txt is not a Standard MIDI File"):
         read_score(text)
     empty = _file(tmp_path / "empty.mid", [[mido.MetaMessage("set_tempo", tempo=500_000, time=0)]])
-    with pytest.raises(ScoreError, match="empty.mid has no notes"):
+    with pytest.raises(ScoreError, match=r"empty\.mid has no notes"):
         read_score(empty)
     with pytest.raises(ScoreError, match="no such file"):
         read_score(tmp_path / "missing.mid")
