@@ -82,6 +82,15 @@ class MicConfig:
             )
         if self.ring_seconds * self.sample_rate < self.block_size:
             raise ValueError(f"ring_seconds {self.ring_seconds} s holds less than one block")
+        self._check_latency()
+
+    def _check_latency(self) -> None:
+        """PortAudio takes seconds or its words "low" and "high"; anything else fails at configure."""
+        if isinstance(self.latency, str):
+            if self.latency not in ("low", "high"):
+                raise ValueError(f'mic.latency must be "low", "high" or a number of s, got {self.latency!r}')
+        elif isinstance(self.latency, bool) or not 0 <= self.latency <= 1:  # also refuses nan
+            raise ValueError(f"mic.latency must be in 0..1 s, got {self.latency!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -62,7 +62,7 @@ TORQUE_CEILING = 1.0
 class XM430Config:
     """The servo bus: port, servos and the unit conversions."""
 
-    port: str = "/dev/ttyUSB0"  # serial device of the U2D2 (or the twin's pty)
+    port: str = "/dev/dynamixel"  # the U2D2, as dtxd's udev rule names it (or /dev/ttyUSB0; the twin's pty)
     baudrate: int = 1_000_000  # bit/s; factory-new servos talk at 57600
     ids: tuple[int, ...] = (1, 2)  # servo IDs: shoulder, elbow
     torque_constant: float = 3.0 / 2.3  # N m/A: the XM430-W210 stall ratio (3.0 N m at 2.3 A, 12 V)

@@ -66,7 +66,8 @@ def _open_error(name: str, exc: Exception) -> DeviceNotFound:
             f"servo port {name} is in use by another process (it holds the port's lock); stop that one first"
         )
     reason = os.strerror(code) if isinstance(code, int) else str(exc)
-    return DeviceNotFound(f"cannot open servo port {name}: {reason}")
+    hint = " (`dtxd scan` lists the serial ports and the servos on them)" if code == errno.ENOENT else ""
+    return DeviceNotFound(f"cannot open servo port {name}: {reason}{hint}")
 
 
 def _close_quietly(port: PortHandler) -> None:

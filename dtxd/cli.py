@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
-import logging
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from dtxd import __version__
+from dtxd.daemon.logs import LEVELS
+from dtxd.daemon.logs import set_level as set_log_level
+from dtxd.daemon.logs import setup as setup_logging
 
 TYPES_ALL = ("1-", "2-", "3-", "1+", "2+", "3+")
 
@@ -19,17 +23,26 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dtxd", description=__doc__)
     p.add_argument("--version", action="version", version=f"dtxd {__version__}")
     p.add_argument("--sim", action="store_true", help="shorthand for `dtxd run --sim`")
-    p.add_argument("--config", type=Path, help="TOML config file (default: built-in defaults)")
+    p.add_argument("--config", type=Path, help="TOML config file (default: $DTXD_CONFIG, else /etc/dtxd/dtxd.toml)")
+    p.add_argument("--log-level", choices=LEVELS, help="log level (default [daemon] log_level, info)")
     # The global options are accepted after the subcommand too (`dtxd run --config F`, as the
     # systemd unit writes it). SUPPRESS keeps a value given before the subcommand.
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", type=Path, default=argparse.SUPPRESS, help="TOML config file")
+    levels = {"choices": LEVELS, "help": "log level: debug, info, warning, error (default [daemon] log_level, info)"}
+    common.add_argument("--log-level", default=argparse.SUPPRESS, **levels)
     sub = p.add_subparsers(dest="command", parser_class=_subparser(common))
 
-    run = sub.add_parser("run", help="the daemon: on the robot, or on the twin with --sim")
+    run = sub.add_parser(
+        "run",
+        help="the daemon: on the robot, or on the twin with --sim",
+        description="The daemon. SIGTERM, SIGHUP and Ctrl-C stop it cleanly (torque off, exit 0); SIGHUP does"
+        " not reload. Other catchable fatal signals (SIGQUIT, SIGUSR1, SIGUSR2, ...) stop it the same way,"
+        " then it exits 128 + the signal's number.",
+    )
     run.add_argument("--sim", action="store_true", help="run on the MuJoCo twin, in real time")
     run.add_argument("--pattern", choices=("constant", "random", "off"), help="target generator at start")
-    run.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM/Ctrl-C)")
+    run.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM, SIGHUP or Ctrl-C)")
     for q in (run, p):
         q.add_argument("--seed", type=int, default=0, help="seed of the twin's noise and of the random pattern")
         q.add_argument(
@@ -55,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--seeds", type=int, default=1, help="seeds per run: seed, seed + 1, ... (default 1)")
     ev.add_argument("--lockstep", action="store_true", help="drive the world directly, as fast as it goes")
     ev.add_argument("--jobs", type=int, help="lockstep runs side by side (default: one per CPU; real time: 1)")
-    ev.add_argument("--models", type=Path, default=Path("models"), help="folder of the dtxnet-<type>.pt")
+    ev.add_argument("--models", type=Path, help="folder of the dtxnet-<type>.pt (default: the shipped ones)")
     ev.add_argument("--out", type=Path, default=Path("eval"), help="table, JSON and plots (default eval/)")
     ev.add_argument("--oracle-samples", type=int, default=32, help="world rollouts per tick of the oracle (32)")
     ev.add_argument(
@@ -66,11 +79,13 @@ def _parser() -> argparse.ArgumentParser:
         help="record each run as .rrd (rerun): into folder PATH (default OUT/rerun/), or file PATH.rrd for one run",
     )
 
-    target = sub.add_parser("target", help="schedule a hit (client of a running daemon)")
-    target.add_argument("--volume", type=float, required=True, help="task state o of the hit, 0..2")
+    target = sub.add_parser("target", help="schedule a hit, or clear the schedule (client of a running daemon)")
+    target.add_argument("--volume", type=float, help="task state o of the hit, 0..2 (with --in or --at)")
     when = target.add_mutually_exclusive_group(required=True)
     when.add_argument("--in", dest="in_", type=float, help="seconds from now")
     when.add_argument("--at", type=float, help="UNIX time (s)")
+    when.add_argument("--clear", action="store_true", help="remove the clients' future hits (with --sender: its)")
+    target.add_argument("--sender", help="the client's id: kept with the hit, or whose hits --clear removes")
     pattern = sub.add_parser("pattern", help="switch the target generator (client)")
     pattern.add_argument("name", choices=("constant", "random", "off"))
     pattern.add_argument("--seed", type=int, default=0)
@@ -86,11 +101,26 @@ def _parser() -> argparse.ArgumentParser:
     view.add_argument("--web-port", type=int, default=9090, help="HTTP port of the web viewer (9090)")
     view.add_argument("--grpc-port", type=int, default=9876, help="port the viewer takes the data from (9876)")
     for q in (target, pattern, estop, sub.choices["status"], watch, view):
-        q.add_argument("--robot", help="the daemon's robot id (default: the only one alive)")
+        q.add_argument("--robot", type=_robot_id, help="the daemon's robot id (default: the only one alive)")
 
     scan = sub.add_parser("scan", help="list serial ports and the Dynamixel servos on them")
     scan.add_argument("--port", action="append", default=[], help="port to scan (repeatable); default: all")
     scan.add_argument("--baud", type=int, action="append", default=[], help="baud rate (repeatable)")
+    servo = sub.add_parser("servo", help="servo bring-up: setup (ID, baud rate, mode), zero (the joints' 0 rad)")
+    servo_do = servo.add_subparsers(dest="servo_action", required=True)
+    setup = servo_do.add_parser("setup", help="find the servos, set ID, baud rate, current mode, return delay")
+    setup.add_argument("--port", help="the servos' port (default [xm430] port)")
+    setup.add_argument("--ids", help="IDs to give, in the order of the found IDs, e.g. 1,2 (default [xm430] ids)")
+    setup.add_argument("--baudrate", type=int, help="baud rate to set, bit/s (default [xm430] baudrate)")
+    setup.add_argument("--scan-baud", type=int, action="append", default=[], help="look at this rate only (repeatable)")
+    servo_do.add_parser("zero", help="torque off; the pose the arm is held in becomes 0 rad (Homing Offset, config)")
+    sub.add_parser("cameras", help="list the RealSense cameras: serial, firmware, USB type")
+    service = sub.add_parser("service", help="install or remove the systemd unit, the udev rules and the config")
+    service.add_argument("action", choices=("install", "uninstall"))
+    service.add_argument("--user", default="dtxd", help="the user the daemon runs as (default dtxd)")
+    service.add_argument("--adapter-serial", default="", help="the U2D2's USB serial, for the udev rule")
+    service.add_argument("--print", dest="print_only", action="store_true", help="show the files, write nothing")
+    service.add_argument("--root", type=Path, default=Path("/"), help=argparse.SUPPRESS)  # the tests' folder
 
     collect = sub.add_parser("collect", help="record random-torque babbling through the drivers")
     collect.add_argument("--sim", action="store_true", help="on the twin (the world runs in real time)")
@@ -129,6 +159,16 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _robot_id(value: str) -> str:
+    """--robot as a robot id: "*" or "$*" would be Zenoh wildcards, matching other robots' keys."""
+    from dtxd.settings import check_robot_id
+
+    try:
+        return check_robot_id(value, "--robot")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _subparser(common: argparse.ArgumentParser) -> type[argparse.ArgumentParser]:
     """A subcommand parser class that inherits the global options of `common`."""
 
@@ -140,33 +180,72 @@ def _subparser(common: argparse.ArgumentParser) -> type[argparse.ArgumentParser]
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    args = _parser().parse_args(argv)
+    args = _parser().parse_args(_sim_is_run(sys.argv[1:] if argv is None else list(argv)))
+    setup_logging(args.log_level or "info")
     try:
         return _dispatch(args)
     except Exception as exc:
-        if not isinstance(exc, _expected_errors()):
+        code = exit_code(exc)
+        if code is None:
             raise
         print(f"dtxd: error: {exc}", file=sys.stderr)
-        return 2
+        return code
     except KeyboardInterrupt:
         print("dtxd: interrupted", file=sys.stderr)
         return 130
 
 
-def _expected_errors() -> tuple[type[Exception], ...]:
-    """The errors that end a command with a message, not a traceback: bad input, missing hardware.
+def _sim_is_run(argv: list[str]) -> list[str]:
+    """`dtxd --sim ...` as `dtxd run --sim ...`, so that run's options (--seconds, --pattern) parse.
 
-    Config, dataset and checkpoint errors are ValueErrors. The others come from modules a command
-    may never load, so only those already imported are named: `dtxd status` need not load torch.
+    Without a subcommand the top-level parser would read `--seconds 5` as the subcommand "5".
     """
-    names = {"drivers.base": "DriverError", "dtxd.clients.client": "ClientError", "dtxd.transport": "BridgeError"}
-    return (ValueError, *(getattr(sys.modules[m], n) for m, n in names.items() if m in sys.modules))
+    if "--sim" not in argv or any(a in _COMMANDS for a in argv):
+        return argv
+    return ["run", *argv]
+
+
+# The subcommands of _parser (tests/test_bad_input.py checks that they agree).
+_COMMANDS = frozenset(
+    {"run", "demo", "eval", "target", "pattern", "estop", "status", "watch", "view", "scan", "collect", "calibrate"}
+    | {"train", "servo", "cameras", "service"}
+)
+
+
+# Exit codes of sysexits.h (docs/install.md "Exit codes"), so that systemd and scripts tell the
+# causes apart: the unit does not restart a bad config (RestartPreventExitStatus=78). The first
+# class that matches wins, most specific first. The classes are looked up among the modules
+# already imported: `dtxd status` need not load torch to name a checkpoint error.
+EX_DATAERR, EX_UNAVAILABLE, EX_CANTCREAT, EX_CONFIG = 65, 69, 73, 78
+EXIT_CODES = (
+    ("dtxd.transport", "ZenohConfigError", EX_CONFIG),
+    ("dtxd.settings", "ConfigError", EX_CONFIG),
+    ("dtxd.install", "InstallError", EX_CANTCREAT),
+    ("dtxd.dataset", "DatasetError", EX_DATAERR),
+    ("dtxd.dtxnet.checkpoint", "CheckpointError", EX_DATAERR),
+    ("dtxd.clients.score", "ScoreError", EX_DATAERR),
+    ("drivers.base", "DriverError", EX_UNAVAILABLE),
+    ("dtxd.transport", "BridgeError", EX_UNAVAILABLE),
+    ("dtxd.clients.client", "ClientError", EX_UNAVAILABLE),
+    ("builtins", "ValueError", EX_CONFIG),  # a value the config or the command line got wrong
+)
+
+
+def exit_code(exc: BaseException) -> int | None:
+    """The exit code of an error that ends a command with one line; None: a bug, for its traceback."""
+    for module, name, code in EXIT_CODES:
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None and isinstance(exc, cls):
+            return code
+    return None
 
 
 def _dispatch(args: argparse.Namespace) -> int:
     handlers = {
         "scan": _scan,
+        "servo": _servo,
+        "cameras": _cameras,
+        "service": _service,
         "demo": _demo,
         "collect": _collect,
         "calibrate": _calibrate,
@@ -187,36 +266,74 @@ def _dispatch(args: argparse.Namespace) -> int:
     return 2
 
 
+SYSTEM_CONFIG = Path("/etc/dtxd/dtxd.toml")  # what `dtxd service install` writes
+
+
+def config_path(args: argparse.Namespace) -> Path | None:
+    """The config file: --config, else $DTXD_CONFIG, else /etc/dtxd/dtxd.toml if there is one; None: defaults."""
+    if args.config is not None:
+        return args.config
+    if os.environ.get("DTXD_CONFIG"):
+        return Path(os.environ["DTXD_CONFIG"])
+    return SYSTEM_CONFIG if SYSTEM_CONFIG.is_file() else None
+
+
 def _load_config(args: argparse.Namespace):
     from dtxd import config
 
-    return config.load(args.config)
+    cfg = config.load(config_path(args))
+    if args.log_level is None:  # the command line's level wins over the file's
+        set_log_level(cfg.daemon.log_level)
+    return cfg
+
+
+@contextlib.contextmanager
+def _warm_up_of(model: object) -> Iterator[None]:
+    """Name the checkpoint whose first plan is not finite: DTXNetController plans once when it is made.
+
+    Finite but absurd weights (x 1e30) load, then overflow there; a NonFiniteError escaping to
+    the command line can only come from that warm-up (the control task catches those of a tick).
+    """
+    from dtxd.dtxnet.checkpoint import CheckpointError
+    from dtxd.dtxnet.control import NonFiniteError
+
+    try:
+        yield
+    except NonFiniteError as exc:
+        text = f"{model}: the model's first plan is not finite ({exc}); the checkpoint is damaged"
+        raise CheckpointError(text) from exc
 
 
 def _run(args: argparse.Namespace) -> int:
     import asyncio
-    import signal
 
+    from dtxd import config
     from dtxd.daemon.logs import tag_with_mode
     from dtxd.daemon.service import Daemon
+    from dtxd.daemon.signals import StopSignals
     from dtxd.daemon.statusline import Tally, report
 
     cfg = _load_config(args)
     if getattr(args, "pattern", None):
         cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, pattern=args.pattern))
-    daemon = Daemon(cfg, sim=args.sim, seed=args.seed, override_checkpoint=args.override_checkpoint)
+    seconds = getattr(args, "seconds", None)
+    if seconds is not None and not seconds > 0:  # 0 would run until SIGTERM, nan never
+        raise ValueError(f"--seconds must be > 0, got {seconds}")
+    config.check_record(cfg)  # before anything is armed: a recording that cannot start stops the run
+    with _warm_up_of(cfg.daemon.model):
+        daemon = Daemon(cfg, sim=args.sim, seed=args.seed, override_checkpoint=args.override_checkpoint)
     tag_with_mode(daemon)
     every = args.status_every
     if every is None:  # systemd's journal gets the mode changes, a person at a terminal a line every 5 s
         every = 5.0 if sys.stderr.isatty() and "INVOCATION_ID" not in os.environ else 0.0
     tally = Tally()
     daemon.tick_listeners.append(tally)
+    signals = StopSignals()  # SIGTERM, SIGHUP, SIGINT and the catchable fatal ones: all stop with torque off
 
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
+        signals.install(loop, stop)
         if getattr(args, "seconds", None):
             loop.call_later(args.seconds, stop.set)
         reporting = asyncio.create_task(report(daemon, tally, every, stop)) if every > 0 else None
@@ -225,10 +342,11 @@ def _run(args: argparse.Namespace) -> int:
             await reporting
 
     asyncio.run(main())
-    return 0
+    return signals.exit_code
 
 
 def _eval(args: argparse.Namespace) -> int:
+    from dtxd import assets
     from dtxd.experiments.eval_report import TARGETS
     from dtxd.experiments.evaluate import CONTROLLERS, evaluate
 
@@ -247,8 +365,19 @@ def _eval(args: argparse.Namespace) -> int:
     oracle = OracleConfig(samples=args.oracle_samples, seed=args.seed)
     cfg = _load_config(args)
     jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1) if args.lockstep else 1
+    models = args.models or assets.models()  # the shipped checkpoints, wherever dtxd is installed
     evaluate(
-        cfg, controllers, targets, args.minutes, seeds, args.out, args.models, oracle, args.lockstep, jobs, args.rerun
+        cfg,
+        controllers,
+        targets,
+        args.minutes,
+        seeds,
+        args.out,
+        models,
+        oracle,
+        args.lockstep,
+        jobs,
+        args.rerun,
     )
     print((args.out / "results.md").read_text())
     return 0
@@ -269,16 +398,26 @@ def _client(args: argparse.Namespace) -> int:
         view(zcfg, args.robot, args.save, args.seconds, args.web, args.web_port, args.grpc_port)
         return 0
     key, doc = {
-        "target": lambda: (
-            "cmd/target",
-            {"volume": args.volume, **({"in": args.in_} if args.in_ is not None else {"at": args.at})},
-        ),
+        "target": lambda: _target(args),
         "pattern": lambda: ("cmd/pattern", {"pattern": args.name, "seed": args.seed}),
         "estop": lambda: ("cmd/estop", {"estop": not args.clear}),
         "status": lambda: ("status", None),
     }[args.command]()
     print(json.dumps(client.request(zcfg, args.robot, key, doc), indent=2))
     return 0
+
+
+def _target(args: argparse.Namespace) -> tuple[str, dict]:
+    """`dtxd target`: cmd/target for one hit, or cmd/clear with --clear (every client's hits, or --sender's)."""
+    sender = {"sender": args.sender} if args.sender is not None else {}
+    if args.clear:
+        if args.volume is not None:
+            raise ValueError("--clear removes hits: give it no --volume")
+        return "cmd/clear", sender
+    if args.volume is None:
+        raise ValueError("give --volume V with --in S or --at T (or --clear)")
+    when = {"in": args.in_} if args.in_ is not None else {"at": args.at}
+    return "cmd/target", {"volume": args.volume, **when, **sender}
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -293,6 +432,8 @@ def _collect(args: argparse.Namespace) -> int:
     from dtxd.view.recording import rrd_path
 
     cfg = _load_config(args)
+    if args.steps is not None and args.steps < 1:  # 0 would silently mean [collect] steps
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, collect=dataclasses.replace(cfg.collect, seed=args.seed))
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -306,7 +447,7 @@ def _collect(args: argparse.Namespace) -> int:
         raise ValueError("--targets and --noise choose what a --controller does: give --controller MODEL")
     rerun = rrd_path(args.rerun, out.with_suffix(".rrd"), out.stem) if args.rerun is not None else None
     out.parent.mkdir(parents=True, exist_ok=True)
-    with progress.ticks("collect") as show:
+    with progress.ticks("collect") as show, _warm_up_of(args.controller):
         collect(cfg, out, args.sim, args.steps, show, args.lockstep, rerun, control)
     print(out)
     if rerun is not None:
@@ -370,6 +511,42 @@ def _scan(args: argparse.Namespace) -> int:
     if not results:
         print("no servos answered", file=sys.stderr)
         return 1
+    return 0
+
+
+def _servo(args: argparse.Namespace) -> int:
+    from dtxd import bringup
+
+    xm430 = _load_config(args).xm430
+    if args.servo_action == "setup":
+        return bringup.setup_command(xm430, args.port, args.ids, args.baudrate, args.scan_baud)
+    return bringup.zero_command(xm430, args.config)
+
+
+def _cameras(args: argparse.Namespace) -> int:
+    from drivers.base import DeviceNotFound
+    from drivers.cameras import list_cameras
+
+    cameras = list_cameras()
+    if not cameras:
+        raise DeviceNotFound("no RealSense camera found (is it plugged into a USB 3 port? `lsusb | grep 8086`)")
+    for camera in cameras:
+        print(camera.line())
+    return 0
+
+
+def _service(args: argparse.Namespace) -> int:
+    from dtxd import install
+
+    config = str(args.config.resolve()) if args.config else "/" + install.CONFIG  # --config: the unit's config file
+    svc = install.Service(user=args.user, config=config, adapter_serial=args.adapter_serial)
+    if args.print_only:
+        for rel, text in install.files(svc).items():
+            print(f"# /{rel}\n{text}")
+        return 0
+    act = install.install if args.action == "install" else install.uninstall
+    for line in act(svc, args.root):
+        print(line)
     return 0
 
 

@@ -8,11 +8,13 @@ names the file, the section and the key. `systemd/dtxd.toml` lists every key wit
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import os
+import stat
+import tempfile
 import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,66 +22,25 @@ import tomlkit
 
 from drivers.d435_config import D435Config
 from drivers.mic import MicConfig
-from drivers.xm430 import TORQUE_CEILING, XM430Config
+from drivers.xm430 import XM430Config
+from dtxd import assets
 from dtxd.dtxnet.config import BabbleConfig, ControlConfig, PlannerConfig, TrainConfig
 from dtxd.perception.image import ImageConfig
+from dtxd.perception.sound import DRUM_BAND
 from dtxd.perception.task import SoundCalibration
+from dtxd.settings import RANGES, ConfigError, check_robot_id, checked, short_repr
 
-
-class ConfigError(ValueError):
-    """A configuration that cannot be used; the message names the file, section and key."""
-
-
-_TQ = (-TORQUE_CEILING, TORQUE_CEILING, "N m")
-# The range of every float key (both ends included), README "Configuration". A key of a tuple
-# applies to each item; "key[i]" to one position. Nothing non-finite is ever accepted.
-RANGES: dict[str, tuple[float, float, str]] = {
-    "xm430.torque_constant": (0.1, 10.0, "N m/A"),
-    "xm430.current_unit": (1e-4, 1e-2, "A"),
-    "xm430.torque_limit": (0.01, TORQUE_CEILING, "N m"),
-    "d435.stop_timeout": (0.05, 30.0, "s"),
-    "mic.ring_seconds": (0.5, 60.0, "s"),
-    "mic.latency": (0.0, 1.0, "s"),
-    "mic.gap_tolerance": (0.001, 1.0, "s"),
-    "mic.gap_confirm": (0.01, 10.0, "s"),
-    "image.flow_scale": (0.1, 100.0, ""),
-    "image.farneback[0]": (0.1, 0.9, "pyramid scale"),
-    "image.farneback[5]": (0.5, 3.0, "poly sigma"),
-    "sound.v_thre": (1e-12, 1e12, "band peak"),
-    "sound.v_ref": (1e-12, 1e12, "band peak"),
-    "sound.lockstep_delay": (0.0, 0.2, "s"),
-    "babble.du_max": (0.001, TORQUE_CEILING, "N m"),
-    "babble.u_min": _TQ,
-    "babble.u_max": _TQ,
-    "babble.theta_min": (-math.pi, math.pi, "rad"),
-    "babble.theta_max": (-math.pi, math.pi, "rad"),
-    "collect.rate": (1.0, 100.0, "Hz"),
-    "train.w_j": (0.0, 1e4, ""),
-    "train.w_i": (0.0, 1e4, ""),
-    "train.w_o": (0.0, 1e4, ""),
-    "train.alpha": (1.0, 1e3, ""),
-    "train.train_fraction": (0.05, 0.95, ""),
-    "train.lr": (1e-7, 1.0, ""),
-    "control.gamma_max": (0.0, 2 * TORQUE_CEILING, "N m"),
-    "control.u_min": _TQ,
-    "control.u_max": _TQ,
-    "control.alpha": (1.0, 1e3, ""),
-    "planner.ready_kp": (0.0, 10.0, "N m/rad"),
-    "planner.ready_kd": (0.0, 1.0, "N m s/rad"),
-    "planner.quiet": (0.0, 1e3, ""),
-    "planner.ready_pose": (-math.pi, math.pi, "rad"),
-    "daemon.stale_joints": (0.01, 1.0, "s"),
-    "daemon.stale_frame": (0.01, 1.0, "s"),
-    "daemon.stale_audio": (0.01, 1.0, "s"),
-    "view.rate": (0.0, 30.0, "Hz"),
-}
+MIN_WINDOW, MAX_WINDOW = 256, 480_000  # samples: 5 ms at 48 kHz .. the longest ring buffer
 
 
 @dataclass(frozen=True)
 class RobotConfig:
     """Who this robot is."""
 
-    id: str = "wadaiko"  # the <robot> in the Zenoh keys dtxd/<robot>/...
+    id: str = "wadaiko"  # the <robot> in the Zenoh keys dtxd/<robot>/..., [a-z0-9_-]{1,64}
+
+    def __post_init__(self) -> None:
+        check_robot_id(self.id, "[robot] id")
 
 
 @dataclass(frozen=True)
@@ -94,6 +55,15 @@ class SoundConfig:
     # PortAudio). Measured on the twins: a strike reaches the onset tick 61 ms later in real time
     # against 45 ms in lockstep, 60 ms with this delay (README "Data collection").
     lockstep_delay: float = 0.015
+
+    def __post_init__(self) -> None:
+        # A shorter window has no FFT bin in the drum band at most rates; 0 would read as a sensor
+        # that never delivers ("not 0 audio samples") instead of as a bad key.
+        if isinstance(self.window, bool) or not MIN_WINDOW <= self.window <= MAX_WINDOW:
+            raise ValueError(
+                f"[sound] window = {short_repr(self.window)} samples must be in {MIN_WINDOW}..{MAX_WINDOW} "
+                "(3200 is 1/15 s at 48 kHz)"
+            )
 
     def calibration(self) -> SoundCalibration | None:
         """The calibration, or None before `dtxd calibrate` has run."""
@@ -114,8 +84,12 @@ class CollectConfig:
     camera_workers: int = 2  # processes that render a lockstep collection's camera; 0: in the control loop
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.rate <= 0 or self.raw_every < 1:
-            raise ValueError("steps and raw_every must be >= 1 and rate > 0")
+        for key in ("steps", "raw_every"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"collect.{key} must be >= 1, got {short_repr(getattr(self, key))}")
+        lo, hi, _ = RANGES["collect.rate"]
+        if isinstance(self.rate, bool) or not lo <= self.rate <= hi:  # also refuses nan
+            raise ValueError(f"collect.rate must be a number of Hz in [{lo:g}, {hi:g}], got {short_repr(self.rate)}")
         if not 0 <= self.camera_workers <= 16:
             raise ValueError(f"collect.camera_workers must be in 0..16, got {self.camera_workers}")
 
@@ -124,7 +98,8 @@ class CollectConfig:
 class DaemonConfig:
     """What the daemon runs and how it judges its sensors."""
 
-    model: str = "models/default/dtxnet-1-.pt"  # DTXNET checkpoint; with [planner] ready, the default controller
+    # DTXNET checkpoint; the default is the shipped 1- (in the package), under [planner] ready
+    model: str = field(default_factory=lambda: str(assets.path(assets.DEFAULT_MODEL)))
     pattern: str = "auto"  # target generator at start: constant, random, off; auto: constant with --sim, else off
     stale_joints: float = 0.25  # s: older servo data puts the daemon in safe mode
     stale_frame: float = 0.3  # s: older camera frame, idem
@@ -132,10 +107,17 @@ class DaemonConfig:
     record: str = ""  # folder to record each run into as a dataset; empty: no recording
     threads: int = 1  # torch threads of the optimisation (the loop and the drivers need the other core)
     state_dir: str = ""  # where the e-stop survives restarts; empty: $STATE_DIRECTORY, else ~/.local/state/dtxd
+    log_level: str = "info"  # debug, info, warning or error; --log-level overrides it
 
     def __post_init__(self) -> None:
-        if min(self.stale_joints, self.stale_frame, self.stale_audio) <= 0 or self.threads < 1:
-            raise ValueError("staleness bounds must be > 0 s and threads >= 1")
+        if self.log_level not in ("debug", "info", "warning", "error"):
+            got = short_repr(self.log_level)
+            raise ValueError(f"daemon.log_level must be debug, info, warning or error, got {got}")
+        for key in ("stale_joints", "stale_frame", "stale_audio"):
+            if not getattr(self, key) > 0:  # also refuses nan
+                raise ValueError(f"daemon.{key} must be > 0 s, got {getattr(self, key)}")
+        if self.threads < 1:
+            raise ValueError(f"daemon.threads must be >= 1, got {short_repr(self.threads)}")
         if self.pattern not in ("auto", "constant", "random", "off"):
             raise ValueError(f"pattern must be auto, constant, random or off, got {self.pattern!r}")
 
@@ -194,59 +176,10 @@ class Config:
         cross_check(self)
 
 
-def _allowed(hint: object) -> tuple[type, ...]:
-    """The plain types a field's annotation admits (int, float, str, bool, tuple, None)."""
-    args = typing.get_args(hint)
-    if typing.get_origin(hint) in (types.UnionType, typing.Union):
-        return tuple(t for a in args for t in _allowed(a))
-    if typing.get_origin(hint) is tuple:
-        return (tuple,)
-    return (hint,) if isinstance(hint, type) else ()
-
-
-def _items(where: str, hint: object, value: list) -> list[tuple[object, object]]:
-    """(hint, value) per item: tuple[X, ...] gives X to each, tuple[X, Y, Z] one hint per position."""
-    args = typing.get_args(hint)
-    if not args or (len(args) == 2 and args[1] is Ellipsis):
-        return [(args[0] if args else object, v) for v in value]
-    if len(value) != len(args):
-        raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}: {value!r}")
-    return list(zip(args, value, strict=True))
-
-
-def _check_value(where: str, hint: object, default: object, value: object) -> object:
-    """The TOML value as the field's type, or a ConfigError naming `where`."""
-    allowed = _allowed(hint)
-    if tuple in allowed:
-        if not isinstance(value, list):
-            raise ConfigError(f"{where}: expected a list like {list(default)}, got {value!r}")
-        return tuple(_check_value(f"{where}[{i}]", h, None, v) for i, (h, v) in enumerate(_items(where, hint, value)))
-    if isinstance(value, bool):
-        ok = bool in allowed or object in allowed
-    elif isinstance(value, int):
-        ok = int in allowed or float in allowed or object in allowed
-        value = float(value) if ok and int not in allowed and float in allowed else value
-    else:
-        ok = isinstance(value, allowed) or object in allowed
-    if not ok:
-        names = " or ".join(t.__name__ for t in allowed if t is not type(None))
-        raise ConfigError(f"{where}: expected {names}, got {value!r}")
-    return value
-
-
-def _check_range(where: str, key: str, value: object) -> None:
-    """A ConfigError naming `where` unless each float in `value` is finite and in RANGES[key]."""
-    items = list(enumerate(value)) if isinstance(value, tuple) else [(None, value)]
-    for i, v in items:
-        if not isinstance(v, float):
-            continue
-        at = where if i is None else f"{where}[{i}]"
-        if not math.isfinite(v):
-            raise ConfigError(f"{at}: must be a finite number, got {v}")
-        bounds = RANGES.get(key if i is None else f"{key}[{i}]") or RANGES.get(key)
-        if bounds is not None and not bounds[0] <= v <= bounds[1]:
-            lo, hi, unit = bounds
-            raise ConfigError(f"{at}: must be in [{lo:g}, {hi:g}]{' ' + unit if unit else ''}, got {v:g}")
+def _band_has_bin(window: int, rate: int) -> bool:
+    """Whether an rfft of `window` samples at `rate` Hz has a bin in the drum band (as band_peak needs)."""
+    lo, hi = DRUM_BAND
+    return math.ceil(lo * window / rate) <= math.floor(hi * window / rate)
 
 
 def cross_check(cfg: Config) -> None:
@@ -270,25 +203,60 @@ def cross_check(cfg: Config) -> None:
         raise ValueError("u_min must be below u_max in [control] and [babble]")
     if cfg.planner.ready_pose and len(cfg.planner.ready_pose) != motors:
         raise ValueError(f"planner.ready_pose needs one angle per servo of xm430.ids ({motors}), or none")
+    _check_window(cfg.sound, cfg.mic)
 
 
-def _section(source: str, name: str, cls: type, table: object) -> object:
-    if not isinstance(table, dict):
-        raise ConfigError(f"{source}: [{name}] must be a table")
-    defaults = cls()
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in table.items():
-        where = f"{source}: {name}.{key}"
-        if key not in known:
-            raise ConfigError(f"{where}: unknown key; [{name}] has {', '.join(sorted(known))}")
-        kwargs[key] = _check_value(where, hints[key], getattr(defaults, key), value)
-        _check_range(where, f"{name}.{key}", kwargs[key])
+def _check_window(sound: SoundConfig, mic: MicConfig) -> None:
+    """The sound window must fit the mic's ring buffer and hold an FFT bin in the drum band."""
+    window, rate = sound.window, mic.sample_rate
+    if window > mic.ring_seconds * rate:
+        raise ValueError(
+            f"[sound] window = {window} samples is longer than the mic's ring buffer "
+            f"([mic] ring_seconds x sample_rate = {mic.ring_seconds * rate:g} samples)"
+        )
+    if not _band_has_bin(window, rate):
+        raise ValueError(
+            f"[sound] window = {window} samples at [mic] sample_rate = {rate} Hz has no FFT bin in the drum band "
+            f"{DRUM_BAND[0]:g}-{DRUM_BAND[1]:g} Hz; make it longer"
+        )
+
+
+def section(source: str, name: str, table: object, label: str | None = None) -> object:
+    """Section `name` of Config (its dataclass) from a mapping saved elsewhere (a checkpoint), checked as at load."""
+    cls = type(getattr(Config(), name))
+    return checked(source, name, cls, table, label)
+
+
+def _read(path: Path) -> str:
+    """The text of a config file, or a ConfigError that names it."""
     try:
-        return cls(**kwargs)
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{source}: [{name}]: {exc}") from exc
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"no config file at {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path} is a directory, not a config file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the config file: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a TOML text file (byte {exc.start} is not UTF-8)") from None
+
+
+# The keys that name files or folders. A relative one in a config file is relative to that file's
+# folder, not to wherever dtxd was started (a unit's working directory, a shell's).
+PATH_KEYS = {"daemon": ("model", "record", "state_dir"), "zenoh": ("config_file",), "collect": ("out",)}
+
+
+def _resolved(data: dict, folder: Path) -> dict:
+    """The file's tables with each relative path key made absolute against `folder`."""
+    for section, keys in PATH_KEYS.items():
+        table = data.get(section)
+        for key in keys if isinstance(table, dict) else ():
+            value = table.get(key)
+            if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+                table[key] = str((folder / value).absolute())
+    return data
 
 
 def load(path: Path | None = None) -> Config:
@@ -297,29 +265,89 @@ def load(path: Path | None = None) -> Config:
         return Config()
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no config file at {path}") from None
+        data = tomllib.loads(_read(path))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     sections = {f.name: f for f in dataclasses.fields(Config)}
     kwargs = {}
-    for name, table in data.items():
+    for name, table in _resolved(data, path.parent).items():
         if name not in sections:
             raise ConfigError(f"{path}: unknown section [{name}]; known: {', '.join(sections)}")
-        kwargs[name] = _section(str(path), name, type(getattr(Config(), name)), table)
+        kwargs[name] = checked(str(path), name, type(getattr(Config(), name)), table)
     try:
         return Config(**kwargs)
     except ValueError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
 
 
+def check_writable(folder: str | Path, key: str) -> Path:
+    """The folder, made if need be, or a ConfigError naming `key` if it cannot be made or written in.
+
+    Called before the daemon arms: a recording that fails at its first flush would otherwise stop
+    the run after torque was already switched on.
+    """
+    path = Path(folder)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{key} = {str(folder)!r}: cannot write there: {exc.strerror or exc}") from None
+    return path
+
+
+def check_record(cfg: Config) -> None:
+    """ConfigError naming [daemon] record unless its folder can be written (no folder: no recording)."""
+    if cfg.daemon.record:
+        check_writable(cfg.daemon.record, "[daemon] record")
+
+
 def store_calibration(path: Path, calibration: SoundCalibration) -> None:
-    """Write v_thre and v_ref into [sound] of the TOML file, keeping its comments."""
+    """Write v_thre and v_ref into [sound] of the TOML file, keeping its comments.
+
+    The file is checked before anything is written, then replaced in one rename, so a failure
+    leaves it as it was; the ConfigError names the file and carries the values to enter by hand.
+    """
     path = Path(path)
-    doc = tomlkit.parse(path.read_text()) if path.exists() else tomlkit.document()
-    if "sound" not in doc:
-        doc["sound"] = tomlkit.table()
+    values = f"v_thre = {calibration.v_thre:.6g}, v_ref = {calibration.v_ref:.6g} were not stored"
+    doc = _calibration_doc(path, values)
     doc["sound"]["v_thre"] = float(calibration.v_thre)
     doc["sound"]["v_ref"] = float(calibration.v_ref)
-    path.write_text(tomlkit.dumps(doc))
+    try:
+        _replace(path, tomlkit.dumps(doc))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot write the config file: {exc.strerror or exc}; {values}") from None
+
+
+def _calibration_doc(path: Path, values: str) -> tomlkit.TOMLDocument:
+    """The file's TOML document with a [sound] table, or a ConfigError naming the file."""
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ConfigError(f"{path}: the config file is read-only; {values}")
+    try:
+        doc = tomlkit.parse(_read(path)) if path.exists() else tomlkit.document()
+    except tomlkit.exceptions.ParseError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}; {values}") from None
+    except ConfigError as exc:
+        raise ConfigError(f"{exc}; {values}") from None
+    if "sound" not in doc:
+        doc["sound"] = tomlkit.table()
+    if not isinstance(doc["sound"], dict):
+        raise ConfigError(f"{path}: sound = {short_repr(doc['sound'])} is not a table: fix [sound] first; {values}")
+    return doc
+
+
+def _replace(path: Path, text: str) -> None:
+    """Write `text` to a file beside `path` and rename it over `path`, keeping its mode and owner."""
+    old = path.stat() if path.exists() else None
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        if old is not None:
+            os.chmod(tmp, stat.S_IMODE(old.st_mode))
+            with contextlib.suppress(PermissionError):  # only root can give a file away
+                os.chown(tmp, old.st_uid, old.st_gid)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

@@ -234,6 +234,28 @@ def open_run(path: Path) -> Run:
     return Run(path, attrs, arrays, _read(bg, path, "background", bg.shape[0], unit="rows"))
 
 
+def check_numbers(run: Run, names: tuple[str, ...]) -> None:
+    """DatasetError naming the run and the array unless every value of `names` is finite and time increases.
+
+    open_run checks that the bytes are there; this checks what they say, for the users that
+    compute on them (training): a NaN angle trains to a NaN loss, a NaN time hides every gap.
+    (`o` is NaN by design in a run recorded before calibration: name only the arrays used.)
+    """
+    for name in names:
+        values = run.arrays[name]
+        bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+        if bad.any():
+            raise DatasetError(
+                f"{run.path}: array {name!r} holds NaN or infinite values at {int(bad.sum())} step(s), "
+                f"the first at step {int(np.argmax(bad))}"
+            )
+    time = run.arrays["time"]
+    back = np.flatnonzero(np.diff(time) <= 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise DatasetError(f"{run.path}: array 'time' does not increase at step {i} ({time[i - 1]} -> {time[i]} s)")
+
+
 def _metadata(file: Path) -> dict:
     """The parsed Zarr v3 metadata document at `file`, or a DatasetError naming it."""
     try:

@@ -43,7 +43,8 @@ def one_line(exc: BaseException | str) -> str:
     return " ".join(text.split()) or (type(exc).__name__ if isinstance(exc, BaseException) else "")
 
 
-def _load(path: str) -> zenoh.Config:
+def load_file(path: str) -> zenoh.Config:
+    """A Zenoh JSON5 config file (zenohd's format); ZenohConfigError (one line) when missing or malformed."""
     if not Path(path).is_file():
         raise ZenohConfigError(f"zenoh config file {path} does not exist")
     try:
@@ -52,7 +53,7 @@ def _load(path: str) -> zenoh.Config:
         raise ZenohConfigError(f"zenoh config file {path} is not valid: {one_line(exc)}") from None
 
 
-def _check_files(conf: zenoh.Config, source: str) -> None:
+def check_files(conf: zenoh.Config, source: str) -> None:
     """Every file the config names can be read; else one line naming it (Zenoh's own error does not)."""
     for key, what in FILE_KEYS.items():
         try:
@@ -67,13 +68,24 @@ def _check_files(conf: zenoh.Config, source: str) -> None:
             raise ZenohConfigError(f"zenoh {what} {path} ({key} in {source}): {exc.strerror}") from None
 
 
+def _endpoints(conf: zenoh.Config, key: str) -> list:
+    try:
+        value = json.loads(conf.get_json(key))
+    except (zenoh.ZError, ValueError, TypeError):
+        return []
+    return value if isinstance(value, list) else []
+
+
 def session_config(cfg: ZenohConfig, client: bool = False) -> zenoh.Config:
     """A zenoh.Config: the file (if any), then our keys. `client` makes the CLI's side of it.
+
+    The daemon in mode "client" (a router's client, `connect` naming the router) listens on
+    nothing; the CLI's side connects to `connect`, or to `listen` where that is empty.
 
     A config file that is missing or malformed, or that names a file (users, keys, certificates)
     that cannot be read, raises ZenohConfigError with one line naming the file.
     """
-    conf = _load(cfg.config_file) if cfg.config_file else zenoh.Config()
+    conf = load_file(cfg.config_file) if cfg.config_file else zenoh.Config()
     source = cfg.config_file or "the [zenoh] config"
     try:
         if client:
@@ -81,12 +93,17 @@ def session_config(cfg: ZenohConfig, client: bool = False) -> zenoh.Config:
             conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect or cfg.listen)))
         else:
             conf.insert_json5("mode", json.dumps(cfg.mode))
-            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+            # A Zenoh client listens on what it is given (checked with 1.10): a daemon that is a
+            # router's client listens on nothing, whatever `listen` (or its default) says.
+            listen = [] if cfg.mode == "client" else list(cfg.listen)
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
             if cfg.connect:
                 conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+            elif cfg.mode == "client" and not _endpoints(conf, "connect/endpoints"):
+                raise ZenohConfigError(f'zenoh mode "client" needs connect = [...] (a router\'s endpoints) in {source}')
         conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
         conf.insert_json5("scouting/gossip/enabled", "false")
     except zenoh.ZError as exc:
         raise ZenohConfigError(f"zenoh config {source}: {one_line(exc)}") from None
-    _check_files(conf, source)
+    check_files(conf, source)
     return conf

@@ -17,6 +17,7 @@ import math
 import re
 import time
 import zlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -156,17 +157,27 @@ def _hit(doc: dict, now_mono: float, now_wall: float, sender: str) -> Target:
     return Target(now_mono + ahead, volume, sender)
 
 
-def parse_target(payload: bytes, now_mono: float | None = None, now_wall: float | None = None) -> list[Target]:
+def parse_target(
+    payload: bytes,
+    now_mono: float | None = None,
+    now_wall: float | None = None,
+    offset: Callable[[str], float] | None = None,
+) -> list[Target]:
     """cmd/target: {"v":1, "volume":V, "in":S} or "at":UNIX, or {"v":1, "hits":[...]}.
 
     Either form may carry "sender": the client's id (1-64 of A-Z a-z 0-9 _ . : @ -), which the
     hits keep, so that `cmd/clear` with that sender removes them and no one else's. Zenoh tells
     the daemon nothing of who sent a sample, so the id is the client's to choose and to send.
+
+    `now_wall` is the daemon's wall clock (UNIX s); `offset(sender)` that clock minus the
+    sender's (`cmd/sync`, 0 for a sender never synced): an "at" is a time on the sender's clock.
     """
     doc = _decode(payload)
     now_mono = time.monotonic() if now_mono is None else now_mono
     now_wall = time.time() if now_wall is None else now_wall
     sender = _sender(doc) or ""
+    if offset is not None:
+        now_wall -= offset(sender)  # now on the sender's clock
     if "hits" in doc:
         hits = doc["hits"]
         if set(doc) - {"sender"} != {"v", "hits"} or not isinstance(hits, list) or not hits:
@@ -214,6 +225,39 @@ def parse_clear(payload: bytes) -> ClearCommand:
     if unknown:
         raise CommandError(f'unknown field(s) {_show(sorted(unknown))}; cmd/clear takes "sender" or nothing')
     return ClearCommand(_sender(doc))
+
+
+def parse_sync(payload: bytes) -> str:
+    """cmd/sync: {"v":1, "sender": ID}, whose clock the daemon measures; the sender's id.
+
+    The sender answers queries on `dtxd/clock/<ID>` with its wall time (`parse_clock`).
+    """
+    doc = _decode(payload)
+    unknown = set(doc) - {"v", "sender"}
+    if unknown:
+        raise CommandError(f'unknown field(s) {_show(sorted(unknown))}; cmd/sync takes "sender"')
+    sender = _sender(doc)
+    if sender is None:
+        raise CommandError('cmd/sync needs "sender": the id whose dtxd/clock/<sender> queryable tells its time')
+    return sender
+
+
+def parse_clock(payload: bytes) -> float:
+    """A clock's reply (`dtxd/clock/<sender>`, `dtxd/<robot>/clock`): {"v":1, "time": UNIX s}; its time."""
+    return _number(_decode(payload), "time", 0.0, math.inf)
+
+
+def clock_offset(exchanges: Sequence[tuple[float, float, float]]) -> tuple[float, float]:
+    """NTP's estimate from (t0, t, t1) exchanges: our clock before asking, theirs, ours at the reply.
+
+    The exchange with the smallest round trip t1 - t0 is the one least delayed: its offset, our
+    clock minus theirs, is (t0 + t1) / 2 - t, and it is wrong by at most half that round trip
+    (the uncertainty), whatever the two directions took. (offset, uncertainty), in s.
+    """
+    if not exchanges:
+        raise ValueError("no clock exchanges to estimate an offset from")
+    t0, t, t1 = min(exchanges, key=lambda e: e[2] - e[0])
+    return (t0 + t1) / 2 - t, max(0.0, t1 - t0) / 2
 
 
 # -- telemetry documents and JSON encoding ---------------------------------------------

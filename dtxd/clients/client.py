@@ -1,4 +1,4 @@
-"""The command-line Zenoh clients: target, pattern, estop, status and watch.
+"""The command-line Zenoh clients: target, pattern, estop, status (and status --all) and watch.
 
 Each opens a Zenoh session in client mode to the daemon's endpoint (tcp/127.0.0.1:7447 by
 default), so nothing is needed but a running dtxd. Commands use `get`, so the daemon's reply
@@ -17,11 +17,12 @@ import zenoh
 
 from dtxd.config import ZenohConfig
 from dtxd.transport import BridgeError, one_line, session_config
-from dtxd.wire import dumps
+from dtxd.wire import clock_offset, dumps, parse_clock
 
 TIMEOUT = 3.0  # s to wait for the daemon's reply
 SILENCE = 1.0  # s without a sample (the daemon publishes every tick, in every mode) before asking if it is there
 WATCHED = ("control", "event/hit", "error")  # the keys `watch` shows, a line each
+CLOCK_EXCHANGES = 8  # queries of a daemon's clock for its offset (the least delayed one counts)
 
 
 class ClientError(RuntimeError):
@@ -39,16 +40,20 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         raise ClientError(f"cannot reach a dtxd daemon at {where}: {one_line(exc)}") from None
 
 
+def alive(session: zenoh.Session) -> list[str]:
+    """The robots whose daemon is alive (their liveliness tokens dtxd/<robot>/alive), sorted."""
+    replies = session.liveliness().get("dtxd/*/alive", timeout=TIMEOUT)
+    return sorted({str(r.ok.key_expr).split("/")[1] for r in replies if r.ok is not None})
+
+
 def find_robot(session: zenoh.Session, robot: str | None) -> str:
     """The robot to talk to: the one given, or the only daemon alive."""
     if robot:
         return robot
-    alive = sorted(
-        {str(r.ok.key_expr).split("/")[1] for r in session.liveliness().get("dtxd/*/alive", timeout=TIMEOUT) if r.ok}
-    )
-    if len(alive) != 1:
-        raise ClientError(f"{'no daemon' if not alive else 'several daemons: ' + ', '.join(alive)} alive; give --robot")
-    return alive[0]
+    found = alive(session)
+    if len(found) != 1:
+        raise ClientError(f"{'no daemon' if not found else 'several daemons: ' + ', '.join(found)} alive; give --robot")
+    return found[0]
 
 
 def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> dict:
@@ -63,11 +68,80 @@ def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> 
         for reply in replies:
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
-            raise ClientError(_refusal(reply.err.payload.to_bytes()))
+            raise ClientError(refusal(reply.err.payload.to_bytes()))
     raise ClientError(f"no reply from dtxd/{robot}/{key} within {TIMEOUT} s")
 
 
-def _refusal(payload: bytes) -> str:
+def clock_of(session: zenoh.Session, robot: str, exchanges: int = CLOCK_EXCHANGES) -> tuple[float, float] | None:
+    """The daemon's clock minus this machine's, NTP-style over dtxd/<robot>/clock, and its uncertainty
+    (half the smallest round trip), in s; None when the daemon does not answer its clock."""
+    key, got = f"dtxd/{robot}/clock", []
+    for _ in range(exchanges):
+        t0 = time.time()
+        replies = session.get(key, timeout=TIMEOUT)
+        reply = replies.recv() if replies is not None else None  # the first reply, as it comes
+        t1 = time.time()
+        for _ in replies:  # the end of the query
+            pass
+        if reply is None or reply.ok is None:
+            break
+        try:
+            got.append((t0, parse_clock(reply.ok.payload.to_bytes()), t1))
+        except ValueError:
+            break
+    return clock_offset(got) if got else None
+
+
+def status_all(cfg: ZenohConfig) -> list[dict]:
+    """`dtxd status --all`: every live robot's mode, model type, clock offset from here and last tick."""
+    rows = []
+    with open_session(cfg) as s:
+        robots = alive(s)
+        if not robots:
+            raise ClientError("no daemon alive")
+        for robot in robots:
+            row: dict = {"robot": robot}
+            try:
+                replies = list(s.get(f"dtxd/{robot}/status", timeout=TIMEOUT))
+                ok = next((r.ok for r in replies if r.ok is not None), None)
+                status = json.loads(ok.payload.to_bytes()) if ok is not None else None
+            except (zenoh.ZError, ValueError):
+                status = None
+            clock = clock_of(s, robot)
+            now = time.time()
+            if clock is not None:
+                row["offset"], row["uncertainty"] = clock
+            if status is None:
+                row["error"] = "no status reply"
+            else:
+                row["mode"], row["reason"] = status.get("mode"), status.get("reason", "")
+                row["model"] = (status.get("model") or {}).get("type") or status.get("controller")
+                last = status.get("last_tick")
+                if isinstance(last, dict):
+                    row["tick"] = last.get("tick")
+                    if clock is not None and isinstance(last.get("time"), int | float):
+                        row["tick_age"] = now + clock[0] - last["time"]
+            rows.append(row)
+    return rows
+
+
+def status_lines(rows: list[dict]) -> list[str]:
+    """The table of `dtxd status --all`."""
+    lines = [f"{'robot':16s} {'mode':6s} {'model':8s} {'clock offset':>22s}  last tick"]
+    for r in rows:
+        offset = f"{r['offset']:+.4f} s +-{r['uncertainty']:.4f}" if "offset" in r else "no clock reply"
+        if "error" in r:
+            lines.append(f"{r['robot']:16s} {'-':6s} {'-':8s} {offset:>22s}  {r['error']}")
+            continue
+        tick = "-" if r.get("tick") is None else str(r["tick"])
+        if "tick_age" in r:
+            tick += f" ({r['tick_age']:.2f} s ago)"
+        mode = r["mode"] or "-"
+        lines.append(f"{r['robot']:16s} {mode:6s} {r['model'] or '-':8s} {offset:>22s}  {tick}")
+    return lines
+
+
+def refusal(payload: bytes) -> str:
     """The one line of an error reply: the daemon's "error", or Zenoh's own text without its Rust source paths."""
     try:
         doc = json.loads(payload)

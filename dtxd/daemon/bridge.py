@@ -5,7 +5,8 @@ Keys (payloads are strict JSON with "v": 1, documented in the README):
     view/camera, view/dtxnet               published for `dtxd view` (low priority, dropped under congestion)
     status                                 queryable
     cmd/target, cmd/pattern, cmd/estop,    subscriber (put) and queryable (get, with a reply)
-    cmd/clear
+    cmd/clear, cmd/sync
+    clock                                  queryable: the daemon's wall time, answered at once
     alive                                  liveliness token
 
 Zenoh calls its callbacks on its own threads; they only put the sample or query in a bounded
@@ -16,6 +17,11 @@ document's `commands_dropped`), summed up in one log line and one `error` messag
 second, and a dropped `get` is answered "busy". The e-stop has a lane of its own, drained
 first, so a flood on the other keys cannot delay it. A bad command never raises out of here,
 and a flood of them is logged as one line per key and second, with a count of the rest.
+
+A handler may return an awaitable (`cmd/sync`, which queries the sender's clock): it runs as a
+task on the loop, a bounded number at once, and its query is answered when it is done, so the
+loop goes on draining the other commands meanwhile. `clock` is answered on Zenoh's thread, at a
+bounded rate, so that its time is taken as close to the query's arrival as can be.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import inspect
 import logging
 import threading
 import time
@@ -37,11 +44,14 @@ from dtxd.transport import BridgeError, one_line, session_config
 from dtxd.wire import CommandError, dumps
 
 log = logging.getLogger(__name__)
-COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop", "cmd/clear")
+COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop", "cmd/clear", "cmd/sync")
 TELEMETRY = ("state", "control", "event/hit", "error")
 VIEW = {"view/camera": zenoh.Encoding.IMAGE_JPEG, "view/dtxnet": zenoh.Encoding.APPLICATION_JSON}
 URGENT = frozenset({"cmd/estop"})  # the keys of the e-stop's own lane
 BATCH = 32  # commands handled in one turn of the loop, before other callbacks get theirs
+MAX_TASKS = 16  # commands whose handler awaits (cmd/sync) running at once; more are refused "busy"
+CLOCK_RATE, CLOCK_BURST = 50.0, 16  # `clock` queries answered a second, and at once; the rest "busy"
+DUPLICATE_WAIT = 2.0  # s a router's client waits to learn whether its robot id is alive already
 
 
 @dataclass(frozen=True)
@@ -81,6 +91,25 @@ class _Queue:
     def wait(self) -> float:
         """Seconds until the next item may be handled."""
         return max(0.0, (1.0 - self.tokens) / self.lane.rate)
+
+
+class Bucket:
+    """A token bucket for any thread: `burst` at once, `rate` a second sustained."""
+
+    def __init__(self, rate: float, burst: int) -> None:
+        self.rate, self.burst = rate, burst
+        self._lock = threading.Lock()
+        self._tokens, self._stamp = float(burst), time.monotonic()
+
+    def allow(self) -> bool:
+        with self._lock:
+            now = time.monotonic()
+            self._tokens = min(float(self.burst), self._tokens + (now - self._stamp) * self.rate)
+            self._stamp = now
+            if self._tokens < 1.0:
+                return False
+            self._tokens -= 1.0
+            return True
 
 
 class Intake:
@@ -183,9 +212,14 @@ class Bridge:
         status: Callable[[], dict],
         normal: Lane = NORMAL,
         estop: Lane = ESTOP,
+        wall: Callable[[], float] = time.time,
     ) -> None:
+        """`handlers` by command key: each returns its reply, or an awaitable of it; `wall` is the daemon's clock."""
         self.prefix = f"dtxd/{robot}"
         self._cfg, self._loop, self._handlers, self._status = cfg, loop, handlers, status
+        self._wall = wall
+        self._tasks: set[asyncio.Task] = set()  # the commands whose handler awaits, running
+        self._clock_bucket = Bucket(CLOCK_RATE, CLOCK_BURST)
         self._session: zenoh.Session | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list[object] = []
@@ -215,6 +249,8 @@ class Bridge:
         """Open the session and declare every key; BridgeError (one line) if that cannot be done."""
         try:
             s = self._session = zenoh.open(session_config(self._cfg))
+            if self._cfg.mode == "client":
+                self._check_unique(s)
             for name in TELEMETRY:
                 key = f"{self.prefix}/{name}"
                 self._pubs[name] = s.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
@@ -231,11 +267,78 @@ class Bridge:
                 self._decls.append(s.declare_queryable(key, self._from_zenoh(name, query=True), complete=True))
             status = self._from_zenoh("status", query=True)
             self._decls.append(s.declare_queryable(f"{self.prefix}/status", status, complete=True))
+            self._decls.append(s.declare_queryable(f"{self.prefix}/clock", self._clock, complete=True))
             self._decls.append(s.liveliness().declare_token(f"{self.prefix}/alive"))
         except zenoh.ZError as exc:
             self.close()
             raise BridgeError(self._open_error(exc)) from None
-        log.info("zenoh: %s on %s", self._cfg.mode, ", ".join(self._cfg.listen) or "-")
+        except BridgeError:
+            self.close()
+            raise
+        if self._cfg.mode == "client":
+            log.info("zenoh: client of %s", ", ".join(self._cfg.connect) or "the config file's routers")
+        else:
+            log.info("zenoh: %s on %s", self._cfg.mode, ", ".join(self._cfg.listen) or "-")
+
+    def _check_unique(self, s: zenoh.Session) -> None:
+        """A router's client: BridgeError if a daemon of the same robot id is alive already (its commands
+        would reach both). A peer that listens finds out by its endpoint being in use."""
+        key = f"{self.prefix}/alive"
+        if any(r.ok is not None for r in s.liveliness().get(key, timeout=DUPLICATE_WAIT)):
+            where = ", ".join(self._cfg.connect) or "the router"
+            raise BridgeError(f"{key} is alive already on {where}: is another dtxd running with this robot id?")
+
+    def _clock(self, query: zenoh.Query) -> None:
+        """`clock` (on a Zenoh thread): the daemon's wall time now, for a client's NTP-style offset."""
+        now = self._wall()
+        key = f"{self.prefix}/clock"
+        try:
+            if self._clock_bucket.allow():
+                query.reply(key, dumps({"time": now}))
+            else:
+                error = f"busy: at most {CLOCK_RATE:g} clock queries answered a second"
+                query.reply_err(dumps({"ok": False, "key": key, "error": error, "time": now}))
+            query.drop()
+        except Exception as exc:  # the querier may be gone
+            if self._zenoh_errors.allow(key, one_line(exc)):
+                log.warning("zenoh: the reply on %s failed: %s", key, one_line(exc))
+
+    async def ask(self, key: str, payload: bytes, timeout: float) -> tuple[float, bytes, float] | None:
+        """A get on `key` from the loop, without blocking it: (wall time sent, the first reply's payload,
+        wall time it came), or None when nothing answered within `timeout` s.
+
+        The arrival is stamped on Zenoh's thread, as the reply comes, not when the loop gets to it.
+        """
+        if self._session is None:
+            return None
+        done: asyncio.Future = self._loop.create_future()
+
+        def settle(result) -> None:  # on the loop
+            if not done.done():
+                done.set_result(result)
+
+        def on_reply(reply: zenoh.Reply) -> None:  # on a Zenoh thread
+            t1 = self._wall()
+            if reply.ok is not None:
+                self._soon(settle, (reply.ok.payload.to_bytes(), t1))
+
+        def on_done() -> None:  # the get is over: every reply came, or the timeout
+            self._soon(settle, None)
+
+        t0 = self._wall()
+        try:
+            self._session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout)
+        except zenoh.ZError as exc:
+            raise CommandError(f"cannot query {key}: {one_line(exc)}") from None
+        try:
+            got = await asyncio.wait_for(done, timeout + 1.0)
+        except TimeoutError:
+            return None
+        return None if got is None else (t0, *got)
+
+    def _soon(self, fn: Callable, *args) -> None:
+        with contextlib.suppress(RuntimeError):  # a closed loop: the daemon is going
+            self._loop.call_soon_threadsafe(fn, *args)
 
     def _open_error(self, exc: zenoh.ZError) -> str:
         text = str(exc)
@@ -246,6 +349,8 @@ class Bridge:
         return f"cannot open the Zenoh session ({self._cfg.mode} on {endpoints}): {one_line(exc)}"
 
     def close(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()  # its query is dropped as it ends; the querier's own timeout covers a loop that stops first
         for query in self.intake.close():
             self._safely(f"{self.prefix}/status", query.drop)
         for throttle in (self._bad_puts, self._failures, self._zenoh_errors):
@@ -291,7 +396,7 @@ class Bridge:
         lane = self._lanes["estop" if name in URGENT else "normal"]
         error = f"busy: {lane.queue} commands waiting, at most {lane.rate:g} handled a second; this one was dropped"
         try:
-            query.reply_err(dumps({"ok": False, "key": key, "error": error, "time": time.time()}))
+            query.reply_err(dumps({"ok": False, "key": key, "error": error, "time": self._wall()}))
             query.drop()
         except Exception:  # the querier may be gone; the drop is counted all the same
             pass
@@ -303,7 +408,7 @@ class Bridge:
             lane = self._lanes["estop" if name in URGENT else "normal"]
             error = f"dropped {n:,} commands on {key}: more than {lane.queue} waiting, {lane.rate:g} handled a second"
             log.warning("%s", error)
-            self._safely(key, self.publish, "error", {"ok": False, "key": key, "error": error, "time": time.time()})
+            self._safely(key, self.publish, "error", {"ok": False, "key": key, "error": error, "time": self._wall()})
 
     def _handle(self, name: str, payload: bytes, query: zenoh.Query | None) -> None:
         key = f"{self.prefix}/{name}"  # replies go out under the concrete key, whatever the query's
@@ -314,29 +419,63 @@ class Bridge:
                 raise CommandError(f"{key} is not served by this daemon")
             else:
                 reply = self._handlers[name](payload)
+                if inspect.isawaitable(reply):
+                    self._start(key, reply, query)
+                    query = None  # the task answers it, and drops it
+                    return
                 self.accepted += 1
             if query is not None:
                 query.reply(key, dumps({"ok": True, **reply}))
         except CommandError as exc:
-            self.rejected += 1
-            doc = {"ok": False, "key": key, "error": str(exc), "time": time.time()}
-            if query is not None:
-                self._reply_err(query, doc)
-            else:
-                if self._bad_puts.allow(key, str(exc)):
-                    log.warning("dropped a bad put on %s: %s", key, exc)
-                self.publish("error", doc)  # every one: a put answers a put, never more
+            self._refused(key, query, exc)
         except Exception as exc:  # never let a command take the daemon down, nor flood its log
-            self.rejected += 1
-            self._failed(key, exc)
-            doc = {"ok": False, "key": key, "error": "internal error, see the daemon's log", "time": time.time()}
-            if query is not None:
-                self._reply_err(query, doc)
-            else:
-                self._safely(key, self.publish, "error", doc)
+            self._internal(key, query, exc)
         finally:
             if query is not None:
                 self._safely(key, query.drop)
+
+    def _start(self, key: str, reply, query: zenoh.Query | None) -> None:
+        """Run an awaiting handler as a task of the loop; CommandError ("busy") when MAX_TASKS run."""
+        if len(self._tasks) >= MAX_TASKS:
+            if inspect.iscoroutine(reply):
+                reply.close()  # never started: no "never awaited" warning
+            raise CommandError(f"busy: {MAX_TASKS} commands that wait for an answer are running; ask again")
+        task = self._loop.create_task(self._finish(key, reply, query))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _finish(self, key: str, reply, query: zenoh.Query | None) -> None:
+        try:
+            doc = await reply
+            self.accepted += 1
+            if query is not None:
+                query.reply(key, dumps({"ok": True, **doc}))
+        except CommandError as exc:
+            self._refused(key, query, exc)
+        except Exception as exc:
+            self._internal(key, query, exc)
+        finally:
+            if query is not None:
+                self._safely(key, query.drop)
+
+    def _refused(self, key: str, query: zenoh.Query | None, exc: CommandError) -> None:
+        self.rejected += 1
+        doc = {"ok": False, "key": key, "error": str(exc), "time": self._wall()}
+        if query is not None:
+            self._reply_err(query, doc)
+        else:
+            if self._bad_puts.allow(key, str(exc)):
+                log.warning("dropped a bad put on %s: %s", key, exc)
+            self.publish("error", doc)  # every one: a put answers a put, never more
+
+    def _internal(self, key: str, query: zenoh.Query | None, exc: Exception) -> None:
+        self.rejected += 1
+        self._failed(key, exc)
+        doc = {"ok": False, "key": key, "error": "internal error, see the daemon's log", "time": self._wall()}
+        if query is not None:
+            self._reply_err(query, doc)
+        else:
+            self._safely(key, self.publish, "error", doc)
 
     def _failed(self, key: str, exc: Exception) -> None:
         what = f"{type(exc).__name__}: {exc}"

@@ -7,12 +7,51 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
+import sys
 import time
 
 log = logging.getLogger("dtxd")
 LOG_EVERY = 1.0  # s: at most one log line per key and kind of event in this long
+LEVELS = ("debug", "info", "warning", "error")  # --log-level and [daemon] log_level
+SYSLOG = {logging.CRITICAL: 2, logging.ERROR: 3, logging.WARNING: 4, logging.INFO: 6}  # else 7, debug
 
-FORMAT = "%(asctime)s %(levelname)s [%(robot)s %(mode)s] %(name)s: %(message)s"
+
+def under_journal() -> bool:
+    """Whether stderr is the journal's stream: systemd sets JOURNAL_STREAM to its device:inode."""
+    try:
+        dev, ino = (int(x) for x in os.environ.get("JOURNAL_STREAM", "").split(":"))
+        st = os.fstat(sys.stderr.fileno())
+    except (ValueError, OSError):
+        return False
+    return (st.st_dev, st.st_ino) == (dev, ino)
+
+
+class JournalFormatter(logging.Formatter):
+    """`<N>` first, the syslog priority that journald reads off the line (sd-daemon(3)); no time: journald stamps it."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        priority = next((p for level, p in sorted(SYSLOG.items(), reverse=True) if record.levelno >= level), 7)
+        return f"<{priority}>{super().format(record)}"
+
+
+def formatter(tagged: bool = False) -> logging.Formatter:
+    """One line per record: with its priority under systemd, else with a time and level (`tagged`: [robot mode])."""
+    body = ("[%(robot)s %(mode)s] " if tagged else "") + "%(name)s: %(message)s"
+    if under_journal():
+        return JournalFormatter(body)
+    return logging.Formatter("%(asctime)s %(levelname)s " + body)
+
+
+def setup(level: str = "info") -> None:
+    """The process's logging: one handler on stderr at `level` (one of LEVELS)."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(formatter())
+    logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
+
+
+def set_level(level: str) -> None:
+    logging.getLogger().setLevel(level.upper())
 
 
 class ModeFilter(logging.Filter):
@@ -31,7 +70,7 @@ def tag_with_mode(daemon) -> None:
     """Make the root logger's handlers write `[robot mode]` on every line."""
     for handler in logging.getLogger().handlers:
         handler.addFilter(ModeFilter(daemon))
-        handler.setFormatter(logging.Formatter(FORMAT))
+        handler.setFormatter(formatter(tagged=True))
 
 
 def log_mode(mode: str, reason: str) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import gc
 import logging
 import threading
@@ -30,6 +31,7 @@ from dtxd.control.safety import EstopLatch
 from dtxd.control.task import Controller, ControlTask, TickRecord, WallClock
 from dtxd.control.timeline import Timeline, TimelineFull, make_pattern
 from dtxd.daemon.bridge import Bridge
+from dtxd.daemon.clocks import Clocks, Wall
 from dtxd.daemon.logs import Throttle, log_mode
 from dtxd.daemon.notify import sd_notify
 from dtxd.daemon.status import health, identity
@@ -58,8 +60,14 @@ class Daemon:
         seed: int = 0,
         controller: Controller | None = None,
         override_checkpoint: bool = False,
+        clock_offset: float = 0.0,
     ) -> None:
         self.cfg, self.sim, self.seed = cfg, sim, seed
+        if clock_offset and not sim:
+            raise ValueError("--clock-offset shifts the twin's clock: it needs --sim")
+        # The daemon's wall clock for commands and telemetry (the twin's may be shifted), and the senders' offsets.
+        self.wall = Wall(clock_offset)
+        self.clocks = Clocks(self.wall, self._ask)
         default_robot = type(cfg.robot)().id
         self.robot = "sim" if sim and cfg.robot.id == default_robot else cfg.robot.id
         if controller is None:
@@ -113,7 +121,7 @@ class Daemon:
 
     # -- commands (on the event loop) ------------------------------------------------------
     def on_target(self, payload: bytes) -> dict:
-        hits = parse_target(payload)
+        hits = parse_target(payload, now_wall=self.wall(), offset=self.clocks.offset)
         try:
             self.timeline.schedule(hits)
         except TimelineFull as exc:
@@ -174,7 +182,7 @@ class Daemon:
 
     def _publish_error(self, source: str, error: str) -> None:
         if self.bridge is not None:
-            self.bridge.publish("error", {"source": source, "error": error, "time": time.time()})
+            self.bridge.publish("error", {"source": source, "error": error, "time": self.wall()})
 
     def status(self) -> dict:
         """The status document (queryable dtxd/<robot>/status)."""
@@ -190,8 +198,9 @@ class Daemon:
             "cmd/pattern": self.on_pattern,
             "cmd/estop": self.on_estop,
             "cmd/clear": self.on_clear,
+            "cmd/sync": self.clocks.sync,
         }
-        self.bridge = Bridge(self.cfg.zenoh, self.robot, loop, handlers, self.status)
+        self.bridge = Bridge(self.cfg.zenoh, self.robot, loop, handlers, self.status, wall=self.wall)
         self._said = {level: Throttle(loop, _SUMMARY, level=level) for level in (logging.INFO, logging.WARNING)}
         self._modes = Throttle(loop, "{n:,} more mode changes in the last {s:.1f} s (the last: mode {last})")
         self._loop = loop
@@ -293,8 +302,14 @@ class Daemon:
         log.error("recording stopped, control goes on: %s", error)
         self._publish_error("recorder", f"recording stopped: {error}")
 
+    async def _ask(self, key: str, payload: bytes, timeout: float):
+        """A query of a clock for `Clocks`, through the bridge (on the loop)."""
+        return await self.bridge.ask(key, payload, timeout) if self.bridge is not None else None
+
     def _publish(self, rec: TickRecord, obs: Observation | None) -> None:
         sd_notify("WATCHDOG=1")  # a hung loop stops these and systemd restarts the daemon
+        if self.wall.injected:  # the twin's shifted clock: the tick's UNIX time as this daemon's clock reads it
+            rec = dataclasses.replace(rec, time=rec.time + self.wall.injected)
         publish_tick(self.bridge, rec)
         for listener in self.tick_listeners:
             listener(rec)

@@ -25,6 +25,7 @@ class Running(Protocol):
     view: Any
     devices: Any
     recorder: Any
+    clocks: Any
 
 
 def identity(daemon: Any) -> dict:
@@ -70,8 +71,16 @@ def _recording(d: Running) -> dict | None:
     return {"ok": not r.failure, "path": str(r.writer.path), "steps": r.writer.n_steps, "error": r.failure or None}
 
 
+def _last_tick(d: Running) -> dict | None:
+    """The last tick's number and UNIX time (on the daemon's clock, the twin's injected offset in); None before."""
+    last = d.task.last if d.task is not None else None
+    if last is None:
+        return None
+    return {"tick": last.tick, "time": last.time + d.clocks.wall.injected, "mode": last.mode}
+
+
 def health(d: Running) -> dict:
-    """The part that changes: mode, schedule, counters and the drivers' states.
+    """The part that changes: mode, schedule, counters, the drivers' states and the clocks.
 
     Cheap by design (a status flood must not slow the control): counts, no lists, no I/O.
     """
@@ -97,4 +106,6 @@ def health(d: Running) -> dict:
             "view_frames_dropped": d.view.dropped if d.view else 0,
         },
         "drivers": _drivers(d),
+        "last_tick": _last_tick(d),
+        "clock": d.clocks.status(),
     }

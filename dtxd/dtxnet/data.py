@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dtxd.dataset import Run
+from dtxd.dataset import Run, check_numbers
 from dtxd.perception.task import SoundCalibration
 
 
@@ -72,6 +72,10 @@ class Windows:
         }
 
 
+# The arrays training reads; o comes from v and the calibration (a run's own o may be NaN).
+USED = ("time", "angle", "velocity", "torque", "command", "flow", "v")
+
+
 def _clean_starts(time: np.ndarray, horizon: int, tolerance: float = 1.5) -> np.ndarray:
     """For each start step, whether its horizon + 1 steps follow each other by one period."""
     dt = np.diff(time)
@@ -89,6 +93,7 @@ def split_windows(runs: list[Run], horizon: int, calibration: SoundCalibration, 
     joints, masks, flows, u, o, train, val, train_rows = [], [], [], [], [], [], [], []
     offset = 0
     for run in runs:
+        check_numbers(run, USED)
         n = run.n_steps
         split = round(n * train_fraction)
         if split < horizon + 1 or n - split < horizon + 1:

@@ -9,13 +9,14 @@ from pathlib import Path
 import torch
 
 from dtxd import progress
-from dtxd.dataset import open_run
+from dtxd.dataset import DatasetError, Run, open_run
 from dtxd.dtxnet import checkpoint, report
 from dtxd.dtxnet.data import split_windows
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import EpochRecord, TrainConfig, TrainResult, train
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
+from dtxd.settings import RANGES
 from dtxd.versions import versions
 
 
@@ -38,6 +39,20 @@ def _progress(bar, kind: str, epochs: int):
     return show
 
 
+def _check_rate(run: Run) -> None:
+    """A DatasetError naming the run unless its control_rate is a number of Hz the daemon can run at.
+
+    The checkpoint stores it and the daemon runs at it: 1000 Hz or 0.1 Hz would be refused only
+    when the checkpoint is opened, after the training.
+    """
+    rate = run.attrs.get("control_rate")
+    lo, hi, _ = RANGES["collect.rate"]
+    if rate is None:
+        return  # reported below with the others: the runs must share one rate
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not lo <= rate <= hi:
+        raise DatasetError(f"{run.path}: control_rate is {rate!r}, not a rate in {lo:g}-{hi:g} Hz")
+
+
 def train_types(
     datasets: list[Path],
     types: list[str],
@@ -48,6 +63,8 @@ def train_types(
 ) -> dict[str, dict]:
     """Train each type, write out/dtxnet-<type>.pt and the report; returns a summary per type."""
     runs = [open_run(p) for p in datasets]
+    for run in runs:
+        _check_rate(run)
     rates = {r.attrs.get("control_rate") for r in runs}
     if len(rates) != 1 or None in rates:
         raise ValueError(f"the runs must share one recorded control_rate, got {sorted(map(str, rates))}")

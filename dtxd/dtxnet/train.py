@@ -132,6 +132,11 @@ def train(
             best_state = copy.deepcopy(model.state_dict())
         if progress is not None:
             progress(record, result)
+    if best_state is None:  # every epoch's validation loss was NaN: there is no model to keep
+        raise ValueError(
+            f"training diverged: the validation L_o was not finite in any of {cfg.epochs} epochs "
+            f"(last {result.history[-1].val.L_o}); lower [train] lr or check the datasets"
+        )
     model.load_state_dict(best_state)
     model.to("cpu").eval()
     result.windows_per_second = seen / busy if busy else 0.0

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dtxd.config import check_writable
 from dtxd.perception.sound import band_peak
 from sim.world import World
 
@@ -73,7 +74,8 @@ def save_strip(frames: list[np.ndarray], ticks: list[Tick], path: Path) -> None:
         cv2.putText(small, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1)
         tiles.append(small)
     grid = np.vstack([np.hstack(tiles[:5]), np.hstack(tiles[5:])])
-    cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    if not cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):  # OpenCV reports a failure only so
+        raise ValueError(f"{path}: the camera strip could not be written")
 
 
 def save_sound_plot(ticks: list[Tick], threshold: float, path: Path) -> None:
@@ -104,7 +106,7 @@ def save_sound_plot(ticks: list[Tick], threshold: float, path: Path) -> None:
 
 def main(out: Path, seed: int) -> int:
     """Run the demo, print the strikes and band peaks, and save the strip and the plot."""
-    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out, "--out")  # before the swing, not after it: the PNGs are all it leaves
     world = World(seed=seed)
     try:
         ticks, frames = run_demo(world)
@@ -116,7 +118,10 @@ def main(out: Path, seed: int) -> int:
         if k.impacts or k.band_peak >= threshold:
             hits = ", ".join(f"({t:.3f}, {v:.2f})" for t, v in k.impacts)
             print(f"{k.time:7.3f} {k.torque[0]:12.2f} {k.band_peak:10.4f}  {hits}")
-    save_strip(frames, ticks, out / "camera_strip.png")
-    save_sound_plot(ticks, threshold, out / "sound.png")
+    try:
+        save_strip(frames, ticks, out / "camera_strip.png")
+        save_sound_plot(ticks, threshold, out / "sound.png")
+    except OSError as exc:  # a disk that filled or went read-only during the swing
+        raise ValueError(f"{out}: cannot save the demo's PNGs: {exc.strerror or exc}") from None
     print(f"saved {out / 'camera_strip.png'} and {out / 'sound.png'}")
     return 0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import multiprocessing
 import sys
 import time
@@ -326,9 +327,11 @@ def evaluate(
     `rerun` each run is also recorded as an .rrd: into that folder ('': out/rerun/), or into
     that file when there is one run.
     """
-    out.mkdir(parents=True, exist_ok=True)
+    if not 0 < minutes < math.inf:  # also refuses nan: -1 or 0 minutes would make no run to score
+        raise ValueError(f"--minutes must be a positive number of minutes, got {minutes}")
     if jobs < 1 or (jobs > 1 and not lockstep):
         raise ValueError(f"--jobs must be 1 in real time (runs would load each other) and >= 1, got {jobs}")
+    out.mkdir(parents=True, exist_ok=True)
     oracle = oracle or OracleConfig(seed=seeds[0])
     if "oracle" in controllers:
         oracle.check(cfg.control)  # before the other runs, not after them

@@ -30,11 +30,17 @@ class ImageConfig:
     def __post_init__(self) -> None:
         # OpenCV needs the int positions as ints; JSON and checkpoints may hand them over as floats.
         kinds = (float, int, int, int, int, float)
+        if len(self.farneback) != len(kinds):
+            raise ValueError(f"image.farneback needs {len(kinds)} values, got {len(self.farneback)}")
         object.__setattr__(self, "farneback", tuple(k(v) for k, v in zip(kinds, self.farneback, strict=True)))
+        if self.size != SIZE:  # DTXNET's encoder and the dataset's arrays are 64 x 64
+            raise ValueError(f"image.size must be {SIZE} px, got {self.size}")
         if self.blur < 1 or self.blur % 2 == 0:
-            raise ValueError(f"image blur must be an odd kernel size >= 1, got {self.blur}")
+            raise ValueError(f"image.blur must be an odd kernel size >= 1, got {self.blur}")
         if not 0 < self.threshold < 255:
-            raise ValueError(f"image threshold must be in 1..254, got {self.threshold}")
+            raise ValueError(f"image.threshold must be in 1..254, got {self.threshold}")
+        if self.morph < 1:
+            raise ValueError(f"image.morph must be a kernel size >= 1, got {self.morph}")
 
 
 def _grey(frame: np.ndarray, size: int) -> np.ndarray:
