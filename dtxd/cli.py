@@ -43,6 +43,13 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--sim", action="store_true", help="run on the MuJoCo twin, in real time")
     run.add_argument("--pattern", choices=("constant", "random", "off"), help="target generator at start")
     run.add_argument("--seconds", type=float, help="stop after this long (default: until SIGTERM, SIGHUP or Ctrl-C)")
+    run.add_argument(
+        "--clock-offset",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --sim: the twin's wall clock runs S s ahead (negative: behind), to test clock sync",
+    )
     for q in (run, p):
         q.add_argument("--seed", type=int, default=0, help="seed of the twin's noise and of the random pattern")
         q.add_argument(
@@ -91,7 +98,8 @@ def _parser() -> argparse.ArgumentParser:
     pattern.add_argument("--seed", type=int, default=0)
     estop = sub.add_parser("estop", help="torque off until cleared (client)")
     estop.add_argument("--clear", action="store_true", help="clear the e-stop")
-    sub.add_parser("status", help="the daemon's mode, model, health and counters (client)")
+    status = sub.add_parser("status", help="the daemon's mode, model, health and counters (client)")
+    status.add_argument("--all", action="store_true", help="every live robot: mode, model, clock offset, last tick")
     watch = sub.add_parser("watch", help="live view of targets, predictions, sound, commands, timing (client)")
     watch.add_argument("--seconds", type=float, help="stop after this long")
     view = sub.add_parser("view", help="live view in the rerun viewer: camera, silhouette, joints, o, timing (client)")
@@ -102,6 +110,25 @@ def _parser() -> argparse.ArgumentParser:
     view.add_argument("--grpc-port", type=int, default=9876, help="port the viewer takes the data from (9876)")
     for q in (target, pattern, estop, sub.choices["status"], watch, view):
         q.add_argument("--robot", type=_robot_id, help="the daemon's robot id (default: the only one alive)")
+    play = sub.add_parser("play", help="play a MIDI score on one or more arms, in time (client)")
+    play.add_argument("file", type=Path, help="a Standard MIDI File (.mid)")
+    play.add_argument("--robot", type=_robot_id, action="append", default=[], help="plays every note (repeatable)")
+    play.add_argument(
+        "--part", action="append", default=[], metavar="KEY:ROBOT", help="KEY: #N (track), a note number, a track name"
+    )
+    play.add_argument("--loop", action="store_true", help="play the score again and again until Ctrl-C")
+    play.add_argument("--tempo", type=float, default=1.0, help="speed factor on the file's tempo (default 1)")
+    play.add_argument("--start", type=int, default=1, metavar="BAR", help="start at this bar (default 1)")
+    play.add_argument("--volume", metavar="LOW:HIGH", help="o of velocities 1 and 127 (default 0.4:1.6)")
+    play.add_argument("--lead", type=float, default=2.0, metavar="S", help="s before the first note (default 2)")
+    play.add_argument("--skip-unplayable", action="store_true", help="drop the strikes too close to play, and say so")
+    router = sub.add_parser(
+        "router",
+        help="a Zenoh router for a fleet of daemons",
+        description="A Zenoh router (eclipse-zenoh's router mode) until SIGINT or SIGTERM. Here --config FILE is"
+        " a zenohd JSON5 config, not a TOML one; --listen endpoints replace its own (default tcp/127.0.0.1:7447).",
+    )
+    router.add_argument("--listen", action="append", default=[], metavar="EP", help="endpoint (repeatable)")
 
     scan = sub.add_parser("scan", help="list serial ports and the Dynamixel servos on them")
     scan.add_argument("--port", action="append", default=[], help="port to scan (repeatable); default: all")
@@ -208,7 +235,7 @@ def _sim_is_run(argv: list[str]) -> list[str]:
 # The subcommands of _parser (tests/test_bad_input.py checks that they agree).
 _COMMANDS = frozenset(
     {"run", "demo", "eval", "target", "pattern", "estop", "status", "watch", "view", "scan", "collect", "calibrate"}
-    | {"train", "servo", "cameras", "service"}
+    | {"train", "servo", "cameras", "service", "play", "router"}
 )
 
 
@@ -226,6 +253,7 @@ EXIT_CODES = (
     ("dtxd.clients.score", "ScoreError", EX_DATAERR),
     ("drivers.base", "DriverError", EX_UNAVAILABLE),
     ("dtxd.transport", "BridgeError", EX_UNAVAILABLE),
+    ("dtxd.clients.client", "CommandRefused", EX_DATAERR),
     ("dtxd.clients.client", "ClientError", EX_UNAVAILABLE),
     ("builtins", "ValueError", EX_CONFIG),  # a value the config or the command line got wrong
 )
@@ -257,6 +285,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         "status": _client,
         "watch": _client,
         "view": _client,
+        "play": _play,
+        "router": _router,
     }
     if args.command in handlers:
         return handlers[args.command](args)
@@ -321,7 +351,13 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--seconds must be > 0, got {seconds}")
     config.check_record(cfg)  # before anything is armed: a recording that cannot start stops the run
     with _warm_up_of(cfg.daemon.model):
-        daemon = Daemon(cfg, sim=args.sim, seed=args.seed, override_checkpoint=args.override_checkpoint)
+        daemon = Daemon(
+            cfg,
+            sim=args.sim,
+            seed=args.seed,
+            override_checkpoint=args.override_checkpoint,
+            clock_offset=getattr(args, "clock_offset", 0.0),
+        )
     tag_with_mode(daemon)
     every = args.status_every
     if every is None:  # systemd's journal gets the mode changes, a person at a terminal a line every 5 s
@@ -397,6 +433,12 @@ def _client(args: argparse.Namespace) -> int:
 
         view(zcfg, args.robot, args.save, args.seconds, args.web, args.web_port, args.grpc_port)
         return 0
+    if args.command == "status" and args.all:
+        if args.robot:
+            raise ValueError("status --all lists every robot: give it no --robot")
+        for line in client.status_lines(client.status_all(zcfg)):
+            print(line)
+        return 0
     key, doc = {
         "target": lambda: _target(args),
         "pattern": lambda: ("cmd/pattern", {"pattern": args.name, "seed": args.seed}),
@@ -405,6 +447,32 @@ def _client(args: argparse.Namespace) -> int:
     }[args.command]()
     print(json.dumps(client.request(zcfg, args.robot, key, doc), indent=2))
     return 0
+
+
+def _play(args: argparse.Namespace) -> int:
+    from dtxd.clients import play
+
+    opts = play.Options(
+        args.file,
+        tuple(args.robot),
+        tuple(args.part),
+        args.loop,
+        args.tempo,
+        args.start,
+        args.volume,
+        args.lead,
+        args.skip_unplayable,
+    )
+    return play.main(_load_config(args).zenoh, opts)
+
+
+def _router(args: argparse.Namespace) -> int:
+    from dtxd import router
+
+    config = getattr(args, "config", None)
+    if config is not None and config.suffix == ".toml":
+        raise ValueError(f"dtxd router --config takes a zenohd JSON5 file, not a TOML config: {config}")
+    return router.run(args.listen, str(config) if config is not None else None)
 
 
 def _target(args: argparse.Namespace) -> tuple[str, dict]:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from dtxd.cli import _COMMANDS, _parser, _sim_is_run, main
+from dtxd.cli import _COMMANDS, EX_CONFIG, EX_DATAERR, _parser, _sim_is_run, main
 from dtxd.config import ConfigError, check_record, load
 from dtxd.dataset import DatasetWriter, Step
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
@@ -42,9 +42,9 @@ def _one_line(capsys) -> str:
     return lines[0]
 
 
-def _refused(capsys, argv: list[str], *named: str) -> str:
-    """Run the command: exit 2 and one error line naming each of `named`."""
-    assert main(argv) == 2
+def _refused(capsys, argv: list[str], *named: str, code: int = EX_CONFIG) -> str:
+    """Run the command: exit `code` (sysexits: 78 config, 65 data) and one error line naming each of `named`."""
+    assert main(argv) == code
     line = _one_line(capsys)
     assert all(n in line for n in named), line
     return line
@@ -82,7 +82,14 @@ def test_the_daemon_refuses_a_checkpoint_rate_it_cannot_run(tmp_path: Path, caps
     model = tmp_path / "rate.pt"
     torch.save({**torch.load(SHIPPED, weights_only=True), "control_rate": rate}, model)
     cfg = _config(tmp_path, f'[daemon]\nmodel = "{model}"\n')
-    _refused(capsys, ["run", "--sim", "--seconds", "1", "--config", str(cfg)], str(model), "control_rate", "1-100 Hz")
+    _refused(
+        capsys,
+        ["run", "--sim", "--seconds", "1", "--config", str(cfg)],
+        str(model),
+        "control_rate",
+        "1-100 Hz",
+        code=EX_DATAERR,
+    )
 
 
 # -- the table: config files -----------------------------------------------------------------------
@@ -129,7 +136,7 @@ def _model(tmp_path: Path, edit) -> Path:
 
 def _daemon_refuses(tmp_path: Path, capsys, model: Path, *named: str) -> None:
     cfg = _config(tmp_path, f'[daemon]\nmodel = "{model}"\n')
-    _refused(capsys, ["run", "--sim", "--seconds", "1", "--config", str(cfg)], str(model), *named)
+    _refused(capsys, ["run", "--sim", "--seconds", "1", "--config", str(cfg)], str(model), *named, code=EX_DATAERR)
 
 
 def test_a_checkpoint_of_only_its_format_names_what_it_lacks(tmp_path: Path, capsys) -> None:
@@ -189,14 +196,20 @@ def test_train_refuses_nan_in_a_dataset_naming_the_array_and_the_run(tmp_path: P
     run = _dataset(tmp_path / "nan.zarr", poison=array)
     cfg = _config(tmp_path, CALIBRATED)
     argv = ["train", str(run), "--config", str(cfg), "--epochs", "1", "--out", str(tmp_path / "models")]
-    _refused(capsys, argv, str(run), f"array '{array}'", "step 20")
+    _refused(capsys, argv, str(run), f"array '{array}'", "step 20", code=EX_DATAERR)
     assert not (tmp_path / "models" / "dtxnet-3+.pt").exists()
 
 
 def test_train_refuses_a_dataset_recorded_at_a_rate_it_cannot_run(tmp_path: Path, capsys) -> None:
     run = _dataset(tmp_path / "fast.zarr", rate=1000.0)
     cfg = _config(tmp_path, CALIBRATED)
-    _refused(capsys, ["train", str(run), "--config", str(cfg), "--out", str(tmp_path / "m")], str(run), "control_rate")
+    _refused(
+        capsys,
+        ["train", str(run), "--config", str(cfg), "--out", str(tmp_path / "m")],
+        str(run),
+        "control_rate",
+        code=EX_DATAERR,
+    )
 
 
 # -- the table: calibrate --write ------------------------------------------------------------------

@@ -81,7 +81,7 @@ def test_measured_torque_follows_the_command(killed_run) -> None:
 def test_a_wrong_serial_port_is_named(tmp_path: Path, capsys) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text('[xm430]\nport = "/dev/ttyUSB-missing"\n')
-    assert main(["--config", str(cfg), "collect", "--steps", "10", "--out", str(tmp_path / "x.zarr")]) == 2
+    assert main(["--config", str(cfg), "collect", "--steps", "10", "--out", str(tmp_path / "x.zarr")]) == 69
     assert "/dev/ttyUSB-missing" in capsys.readouterr().err
     assert not (tmp_path / "x.zarr").exists()
 
@@ -119,6 +119,6 @@ def test_an_oracle_run_records_the_oracle_striking_on_the_lockstep_world(tmp_pat
 
 def test_exploration_noise_without_a_controller_is_refused(tmp_path: Path, capsys) -> None:
     args = ["collect", "--sim", "--lockstep", "--steps", "5", "--noise", "0.1", "--out", str(tmp_path / "x.zarr")]
-    assert main(args) == 2
+    assert main(args) == 78  # EX_CONFIG
     assert "give --controller MODEL" in capsys.readouterr().err
     assert not (tmp_path / "x.zarr").exists()

@@ -206,6 +206,6 @@ CLI_CASES = [
 def test_the_cli_exits_with_the_config_code_and_one_line(tmp_path: Path, capsys, text: str, named: str) -> None:
     path = tmp_path / "dtxd.toml"
     path.write_text(text)
-    assert main(["run", "--sim", "--seconds", "1", "--config", str(path)]) == 2
+    assert main(["run", "--sim", "--seconds", "1", "--config", str(path)]) == 78  # EX_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("dtxd: error: ") and named in err[0] and str(path) in err[0]

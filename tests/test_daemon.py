@@ -133,7 +133,7 @@ def test_the_cli_clients_talk_to_the_daemon(daemon, zcfg, tmp_path: Path, capsys
     assert main(["--config", str(cfg), "pattern", "constant"]) == 0
     assert '"pattern": "constant"' in capsys.readouterr().out
     assert main(["--config", str(cfg), "target", "--volume", "1", "--in", "1"]) == 0
-    assert main(["--config", str(cfg), "target", "--volume", "5", "--in", "1"]) == 2
+    assert main(["--config", str(cfg), "target", "--volume", "5", "--in", "1"]) == 65  # refused: EX_DATAERR
     assert "'volume' must be in" in capsys.readouterr().err
     assert main(["--config", str(cfg), "watch", "--seconds", "1"]) == 0
     assert "tick" in capsys.readouterr().out
@@ -143,7 +143,7 @@ def test_the_cli_clients_talk_to_the_daemon(daemon, zcfg, tmp_path: Path, capsys
 def test_a_client_without_a_daemon_says_so(tmp_path: Path, capsys) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:9"]\n')
-    assert main(["--config", str(cfg), "status"]) == 2
+    assert main(["--config", str(cfg), "status"]) == 69  # EX_UNAVAILABLE
     assert "cannot reach a dtxd daemon" in capsys.readouterr().err
 
 

@@ -32,7 +32,7 @@ def _config_file(folder: Path, port: int) -> Path:
 
 
 def test_dtxd_run_refuses_an_image_key_that_differs_from_the_shipped_checkpoint(tmp_path: Path, capsys) -> None:
-    assert main(["--config", str(_config_file(tmp_path, PORT)), "run", "--sim", "--seconds", "1"]) == 2
+    assert main(["--config", str(_config_file(tmp_path, PORT)), "run", "--sim", "--seconds", "1"]) == 78
     assert capsys.readouterr().err == (
         f"dtxd: error: [image] threshold = 50 differs from the checkpoint's 40 ({SHIPPED}); "
         "remove it or pass --override-checkpoint\n"

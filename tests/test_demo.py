@@ -36,5 +36,5 @@ def test_dtxd_demo_prints_strikes_and_saves_the_camera_strip(tmp_path: Path, cap
 def test_a_run_without_its_model_names_the_missing_checkpoint(tmp_path: Path, capsys) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text(f'[daemon]\nmodel = "{tmp_path / "none.pt"}"\n')
-    assert main(["--config", str(cfg), "run", "--sim"]) == 2
+    assert main(["--config", str(cfg), "run", "--sim"]) == 65  # EX_DATAERR: no checkpoint there
     assert "no checkpoint at" in capsys.readouterr().err

@@ -163,5 +163,5 @@ def test_dtxd_calibrate_and_train_from_the_command_line(tmp_path: Path, lockstep
 
 
 def test_train_without_calibration_says_what_to_do(tmp_path: Path, lockstep_run, capsys) -> None:
-    assert main(["train", str(lockstep_run), "--epochs", "1", "--out", str(tmp_path)]) == 2
+    assert main(["train", str(lockstep_run), "--epochs", "1", "--out", str(tmp_path)]) == 78
     assert "dtxd calibrate" in capsys.readouterr().err

@@ -74,12 +74,12 @@ def test_a_real_time_eval_runs_the_daemon_through_the_drivers(small_model: Path,
 
 
 def test_the_oracle_needs_lockstep(tmp_path: Path, capsys) -> None:
-    assert main(["eval", "--controllers", "oracle", "--out", str(tmp_path / "eval")]) == 2
+    assert main(["eval", "--controllers", "oracle", "--out", str(tmp_path / "eval")]) == 78
     assert "--lockstep" in capsys.readouterr().err
 
 
 def test_too_few_oracle_samples_are_refused_before_anything_runs(tmp_path: Path, capsys) -> None:
     args = ["eval", "--controllers", "type0,oracle", "--oracle-samples", "5", "--out", str(tmp_path / "eval")]
-    assert main(args) == 2
+    assert main(args) == 78
     assert "oracle samples must be >= 12" in capsys.readouterr().err
     assert not (tmp_path / "eval" / "results.json").exists()

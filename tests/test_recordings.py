@@ -33,7 +33,7 @@ def test_a_lockstep_eval_records_each_run_into_its_out_folder(tmp_path: Path, ca
 
 def test_an_eval_of_several_runs_refuses_a_single_rrd_file(tmp_path: Path, capsys) -> None:
     args = ["eval", "--lockstep", "--controllers", "silent", "--seeds", "2", "--models", str(MODELS)]
-    assert main([*args, "--out", str(tmp_path), "--rerun", str(tmp_path / "one.rrd")]) == 2
+    assert main([*args, "--out", str(tmp_path), "--rerun", str(tmp_path / "one.rrd")]) == 78
     assert "a file holds one run and this eval has 4" in capsys.readouterr().err
 
 
@@ -54,5 +54,5 @@ def test_a_rerun_path_that_is_a_plain_file_is_refused(tmp_path: Path, capsys) ->
     plain = tmp_path / "notes.txt"
     plain.write_text("x")
     args = ["collect", "--sim", "--lockstep", "--steps", "5", "--out", str(tmp_path / "r.zarr"), "--rerun", str(plain)]
-    assert main(args) == 2
+    assert main(args) == 78
     assert f"--rerun {plain}: not a folder, nor a file ending in .rrd" in capsys.readouterr().err

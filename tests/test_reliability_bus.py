@@ -217,7 +217,7 @@ def test_scan_of_a_port_that_cannot_be_opened_names_it_and_the_os_reason() -> No
         scan(["/dev/ttyUSB-nonexistent"], (1_000_000,))
 
 
-def test_dtxd_scan_of_a_missing_port_exits_2_with_one_error_line() -> None:
+def test_dtxd_scan_of_a_missing_port_exits_69_with_one_error_line() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "dtxd.cli", "scan", "--port", "/dev/nonexistent"],
         capture_output=True,
@@ -226,9 +226,12 @@ def test_dtxd_scan_of_a_missing_port_exits_2_with_one_error_line() -> None:
         cwd=ROOT,
         env=ENV,
     )
-    assert proc.returncode == 2, proc.stderr
+    assert proc.returncode == 69, proc.stderr  # EX_UNAVAILABLE
     errors = [line for line in proc.stderr.splitlines() if "error" in line.lower()]
-    assert errors == ["dtxd: error: cannot open servo port /dev/nonexistent: No such file or directory"]
+    assert errors == [
+        "dtxd: error: cannot open servo port /dev/nonexistent: No such file or directory"
+        " (`dtxd scan` lists the serial ports and the servos on them)"
+    ]
     assert "Traceback" not in proc.stderr
 
 
@@ -251,7 +254,7 @@ def test_the_twin_cli_refuses_bad_arguments_in_one_line(args: list[str], problem
         cwd=ROOT,
         env=ENV,
     )
-    assert proc.returncode == 2, proc.stderr
+    assert proc.returncode == 69, proc.stderr  # EX_UNAVAILABLE
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("python -m sim.dxl_twin: error:"), proc.stderr
     assert problem in lines[0]

@@ -212,13 +212,13 @@ def test_a_garbage_zarr_json_is_named(tmp_path: Path, meta: str) -> None:
     assert str(path / meta) in str(err.value)
 
 
-def test_train_exits_2_naming_the_damaged_array(tmp_path: Path, capsys) -> None:
+def test_train_exits_65_naming_the_damaged_array(tmp_path: Path, capsys) -> None:
     path = _write(tmp_path / "r.zarr", steps=150)
     _chunk(path, "torque", 4).unlink()  # steps 60-74
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text("[sound]\nv_thre = 0.004\nv_ref = 0.08\n")
     argv = ["--config", str(cfg), "train", str(path), "--type", "1-", "--epochs", "1", "--out", str(tmp_path / "m")]
-    assert main(argv) == 2
+    assert main(argv) == 65  # EX_DATAERR
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'torque'" in err[0] and "steps 60-74" in err[0], err
     assert not (tmp_path / "m" / "dtxnet-1-.pt").exists()

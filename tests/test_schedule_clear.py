@@ -99,9 +99,9 @@ def test_the_estop_clears_the_schedule(daemon) -> None:
 def test_dtxd_target_needs_a_volume_unless_it_clears(daemon, tmp_path: Path, capsys) -> None:
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{PORT}"]\n')
-    assert main(["--config", str(cfg), "target", "--in", "1"]) == 2
+    assert main(["--config", str(cfg), "target", "--in", "1"]) == 78
     assert "give --volume" in capsys.readouterr().err
-    assert main(["--config", str(cfg), "target", "--clear", "--volume", "1"]) == 2
+    assert main(["--config", str(cfg), "target", "--clear", "--volume", "1"]) == 78
     assert main(["--config", str(cfg), "target", "--volume", "1", "--in", "50", "--sender", "dave"]) == 0
     capsys.readouterr()
     assert main(["--config", str(cfg), "target", "--clear", "--sender", "dave"]) == 0

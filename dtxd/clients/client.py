@@ -29,6 +29,10 @@ class ClientError(RuntimeError):
     """The daemon could not be reached or refused the command."""
 
 
+class CommandRefused(ClientError):
+    """The daemon answered with an error: the command's input was wrong (the message says why)."""
+
+
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
     """A client session to the daemon's endpoint; ClientError (one line) when it cannot be opened."""
     try:
@@ -68,7 +72,7 @@ def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> 
         for reply in replies:
             if reply.ok is not None:
                 return json.loads(reply.ok.payload.to_bytes())
-            raise ClientError(refusal(reply.err.payload.to_bytes()))
+            raise CommandRefused(refusal(reply.err.payload.to_bytes()))
     raise ClientError(f"no reply from dtxd/{robot}/{key} within {TIMEOUT} s")
 
 
@@ -89,7 +93,10 @@ def clock_of(session: zenoh.Session, robot: str, exchanges: int = CLOCK_EXCHANGE
             got.append((t0, parse_clock(reply.ok.payload.to_bytes()), t1))
         except ValueError:
             break
-    return clock_offset(got) if got else None
+    if not got:
+        return None
+    ours_minus_theirs, uncertainty = clock_offset(got)
+    return -ours_minus_theirs, uncertainty
 
 
 def status_all(cfg: ZenohConfig) -> list[dict]:

@@ -12,9 +12,10 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 
-from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
+from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
+from dtxd.settings import ConfigError
 
 log = logging.getLogger("dtxd")
 
@@ -37,7 +38,7 @@ class Trained:
 def trained_settings(cfg, checkpoint: Checkpoint | None, override: bool = False) -> Trained:
     """The checkpoint's settings, or the config's without a checkpoint (the baselines).
 
-    A CheckpointError names every config key set to a value other than the checkpoint's, unless
+    A ConfigError names every config key set to a value other than the checkpoint's, unless
     `override`: then the config's value is used, with a warning.
     """
     if checkpoint is None:
@@ -72,7 +73,7 @@ def trained_settings(cfg, checkpoint: Checkpoint | None, override: bool = False)
             used[section][key] = value
     if clashes:
         them = "it" if len(clashes) == 1 else "them"
-        raise CheckpointError(f"{'; '.join(clashes)} ({checkpoint.path}); remove {them} or pass {OVERRIDE}")
+        raise ConfigError(f"{'; '.join(clashes)} ({checkpoint.path}); remove {them} or pass {OVERRIDE}")
     return Trained(ImageConfig(**used["image"]), SoundCalibration(**used["sound"]), used["collect"]["rate"])
 
 

@@ -43,9 +43,22 @@ def formatter(tagged: bool = False) -> logging.Formatter:
     return logging.Formatter("%(asctime)s %(levelname)s " + body)
 
 
+class _Stderr(logging.StreamHandler):
+    """A handler on whatever sys.stderr is at each record: one kept from the start may be closed since
+    (pytest swaps stderr per test; a daemon thread logs on after the test that started it)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        """Always sys.stderr: what StreamHandler.__init__ sets is not kept."""
+
+
 def setup(level: str = "info") -> None:
     """The process's logging: one handler on stderr at `level` (one of LEVELS)."""
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _Stderr()
     handler.setFormatter(formatter())
     logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
 
