@@ -21,7 +21,7 @@ def test_install_writes_the_unit_for_this_venv_the_rules_and_a_missing_config(tm
     assert main(["service", "install", "--root", str(tmp_path), "--user", "robot", "--adapter-serial", "FT4NQ1"]) == 0
     unit = (tmp_path / UNIT).read_text()
     assert f"ExecStart={Path(sys.executable).parent / 'dtxd'} run --config /etc/dtxd/dtxd.toml" in unit
-    assert "User=robot" in unit and "RestartPreventExitStatus=78" in unit
+    assert "User=robot" in unit and "RestartPreventExitStatus=65 78" in unit
     assert not re.search("@(dtxd|user|config)@", unit)  # every placeholder filled
     rules = (tmp_path / RULES).read_text()
     assert 'ATTRS{serial}=="FT4NQ1"' in rules and 'SYMLINK+="dynamixel", TAG+="systemd"' in rules
