@@ -85,3 +85,22 @@ def test_the_installed_wheel_strikes_constant_targets_from_an_empty_folder(wheel
     asked, landed = _landed(done.stderr)
     assert asked >= 6 and landed >= asked - 2, done.stderr[-2000:]  # a Constant target every 2 s
     assert not any(empty.iterdir())  # nothing written into the working folder
+
+
+@pytest.mark.slow
+def test_without_pyrealsense2_the_default_drums_on_the_servo_and_mic_twins(wheel: Path, tmp_path: Path) -> None:
+    bin_dir = _venv(tmp_path / "venv", wheel, without_realsense=True)
+    hidden = subprocess.run([bin_dir / "python", "-c", "import pyrealsense2"], capture_output=True, text=True)
+    assert hidden.returncode != 0 and "No module named 'pyrealsense2'" in hidden.stderr
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
+    done = _run(bin_dir, tmp_path, "--config", str(cfg), "run", "--sim", "--seconds", "15", "--status-every", "5")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "running without the camera" in done.stderr
+    asked, landed = _landed(done.stderr)
+    assert asked >= 4 and landed >= asked - 2, done.stderr[-2000:]
+    # A model that sees images cannot run there: one line naming the extra, EX_UNAVAILABLE.
+    sees = tmp_path / "sees.toml"
+    sees.write_text(f'[daemon]\nmodel = "{ROOT / "models" / "dtxnet-3+.pt"}"\n')
+    refused = _run(bin_dir, tmp_path, "--config", str(sees), "run", "--sim", "--seconds", "5")
+    assert refused.returncode == 69 and "pip install 'dtxd[camera]'" in refused.stderr.splitlines()[-1]
