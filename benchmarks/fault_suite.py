@@ -194,7 +194,7 @@ def _window(d: Daemon, flooder: list[str] | None) -> dict:
     else:
         endpoint, seconds = d.cfg.zenoh.listen[0], str(FLOOD_SECONDS)
         key, rest = f"dtxd/{d.robot}/{flooder[0]}", flooder[1:]
-        argv = [sys.executable, "-c", _FLOODER, endpoint, key, seconds, *rest]
+        argv = [sys.executable, "-m", "benchmarks.flood", endpoint, key, seconds, *rest]
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
         proc.stdout.readline()  # "flooding": its session is open, the window starts now
         before = d.counters
@@ -219,29 +219,6 @@ def _flood_window(d: Daemon, name: str, flooder: list[str]) -> bool:
 def _within(window: dict) -> bool:
     """Issue 23's bound on a 10 s window: at most 2 overruns and no bus error tick."""
     return window["overruns"] <= 2 and window["error_ticks"] == 0
-
-
-_FLOODER = """
-import sys, time
-import zenoh
-from dtxd.config import ZenohConfig
-from dtxd.transport import session_config
-endpoint, key, seconds, rate, kind = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5]
-payload = sys.argv[6].encode() if len(sys.argv) > 6 else None
-with zenoh.open(session_config(ZenohConfig(listen=(endpoint,)), client=True)) as s:
-    pub = s.declare_publisher(key) if kind == "put" else None
-    print("flooding", flush=True)
-    start, n = time.monotonic(), 0
-    while (now := time.monotonic() - start) < seconds:
-        while n < int(now * rate):  # paced: the rate, on average, in bursts of a few ms
-            if pub is not None:
-                pub.put(payload)
-            else:
-                list(s.get(key, timeout=2.0))
-            n += 1
-        time.sleep(0.002)
-print(n, flush=True)
-"""
 
 
 def _full_then_clear(d: Daemon) -> bool:

@@ -14,6 +14,7 @@ from dtxd.control.trained import trained_settings
 from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
+from dtxd.settings import ConfigError
 from tests.support.checkpoints import SHIPPED, variant
 
 
@@ -41,15 +42,15 @@ def test_the_checkpoint_wins_over_keys_left_at_their_default(tmp_path: Path) -> 
 
 def test_a_key_set_to_another_value_is_refused_naming_it(tmp_path: Path) -> None:
     ck = Checkpoint(variant(tmp_path, control_rate=10.0))
-    with pytest.raises(CheckpointError) as err:
+    with pytest.raises(ConfigError) as err:
         trained_settings(_with(Config(), "image", threshold=50), ck)
     assert str(err.value) == (
         f"[image] threshold = 50 differs from the checkpoint's 40 ({ck.path}); remove it or pass --override-checkpoint"
     )
     cfg = _with(_with(Config(), "collect", rate=20.0), "image", farneback=(0.4, 2, 9, 3, 5, 1.1))
-    with pytest.raises(CheckpointError, match=r"farneback = \[0\.4, 2, 9, 3, 5, 1\.1\] differs .* \[0\.5, 2, 9, 3, 5"):
+    with pytest.raises(ConfigError, match=r"farneback = \[0\.4, 2, 9, 3, 5, 1\.1\] differs .* \[0\.5, 2, 9, 3, 5"):
         trained_settings(cfg, ck)
-    with pytest.raises(CheckpointError, match=r"\[collect\] rate = 20\.0 differs from the checkpoint's 10\.0"):
+    with pytest.raises(ConfigError, match=r"\[collect\] rate = 20\.0 differs from the checkpoint's 10\.0"):
         trained_settings(cfg, ck)
 
 
@@ -57,7 +58,7 @@ def test_a_calibration_equal_to_the_checkpoints_is_accepted_and_another_refused(
     ck = Checkpoint(SHIPPED)
     same = _with(Config(), "sound", **ck.calibration.as_dict())
     assert trained_settings(same, ck).calibration == ck.calibration
-    with pytest.raises(CheckpointError, match=r"\[sound\] v_ref = 0\.09 differs"):
+    with pytest.raises(ConfigError, match=r"\[sound\] v_ref = 0\.09 differs"):
         trained_settings(_with(same, "sound", v_ref=0.09), ck)
 
 

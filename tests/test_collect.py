@@ -107,7 +107,7 @@ def test_an_oracle_run_records_the_oracle_striking_on_the_lockstep_world(tmp_pat
     out = tmp_path / "oracle.zarr"
     args = ["--config", "models/sim.toml", "collect", "--sim", "--steps", "45", "--seed", "400"]
     args += ["--controller", "oracle"]
-    assert main([*args, "--targets", "constant", "--out", str(out)]) == 2  # it plans on the world: lockstep only
+    assert main([*args, "--targets", "constant", "--out", str(out)]) == 78  # it plans on the world: lockstep only
     assert "needs --sim --lockstep" in capsys.readouterr().err and not out.exists()
     assert main([*args, "--lockstep", "--targets", "constant", "--out", str(out)]) == 0
     run = open_run(out)

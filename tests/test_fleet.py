@@ -38,7 +38,7 @@ from dtxd.daemon.bridge import Bridge
 from dtxd.experiments.metrics import match
 from dtxd.router import open_router, router_config
 from dtxd.transport import ZenohConfigError, session_config
-from tests.support.loopback import free_port, wait_for
+from tests.support.loopback import free_port, wait_for, wait_subscribed
 
 RATE = 15.0  # Hz: the shipped model's control rate
 PERIOD = 1 / RATE
@@ -286,3 +286,76 @@ def test_dtxd_router_runs_until_sigterm_and_routes(tmp_path: Path) -> None:
             os.kill(proc.pid, signal.SIGKILL)
     text = log.read_text()
     assert f"listening on {endpoint}" in text and "stopped (SIGTERM)" in text
+
+
+FLEET_DOC = Path(__file__).resolve().parents[1] / "docs" / "fleet.md"
+
+
+def _router_block() -> str:
+    """The router config of docs/fleet.md: the json5 block after its marker comment."""
+    text = FLEET_DOC.read_text()
+    after = text.split("tests/test_fleet.py runs this block on loopback -->", 1)[1]
+    return after.split("```json5\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_fleet_acl_lets_each_robot_publish_only_under_its_own_key(tmp_path: Path) -> None:
+    import asyncio
+
+    users = tmp_path / "fleet-users.txt"
+    users.write_text("arm1:a1-secret\narm2:a2-secret\noperator:op-secret\n")
+    router_file = tmp_path / "router.json5"
+    router_file.write_text(_router_block().replace("/etc/dtxd/fleet-users.txt", str(users)))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    def login(user: str, password: str) -> ZenohConfig:
+        file = tmp_path / f"{user}.json5"
+        file.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}))
+        return ZenohConfig(mode="client", connect=(endpoint,), config_file=str(file))
+
+    loop = asyncio.new_event_loop()
+    serving = threading.Thread(target=loop.run_forever, daemon=True)
+    serving.start()
+    targets: list[bytes] = []
+    with open_router(router_config((endpoint,), str(router_file))):
+        arm1 = Bridge(login("arm1", "a1-secret"), "arm1", loop, {"cmd/target": lambda p: targets.append(p) or {}}, dict)
+        arm1.open()  # its own keys: telemetry, commands, status, clock, token (and the check that arm1 is free)
+        try:
+            with (
+                zenoh.open(session_config(login("operator", "op-secret"), client=True)) as op,
+                zenoh.open(session_config(login("arm1", "a1-secret"), client=True)) as rogue,
+                zenoh.open(session_config(login("arm2", "a2-secret"), client=True)) as arm2,
+            ):
+                seen: list[str] = []
+                for key in ("dtxd/arm1/state", "dtxd/arm2/state"):  # key by key, as `dtxd watch` subscribes
+                    op.declare_subscriber(key, lambda s: seen.append(f"{s.key_expr} {s.payload.to_bytes().decode()}"))
+                overheard: list[str] = []
+                arm2.declare_subscriber("dtxd/arm1/**", lambda s: overheard.append(str(s.key_expr)))
+                assert wait_subscribed(arm1, "state")
+                arm1.publish("state", {"tick": 1})
+                assert wait_for(lambda: 'dtxd/arm1/state {"v":1,"tick":1}' in seen, 10), seen
+                # arm1 (the user) fakes arm2's telemetry and token, then publishes under its own key: that
+                # comes, after the fake on the same link, so the fake was dropped.
+                token = rogue.liveliness().declare_token("dtxd/arm2/alive")
+                rogue.put("dtxd/arm2/state", b"fake")
+                rogue.put("dtxd/arm1/state", b"after the fake")
+                assert wait_for(lambda: "dtxd/arm1/state after the fake" in seen, 10), seen
+                assert not [x for x in seen if x.startswith("dtxd/arm2/")]
+                alive = [str(r.ok.key_expr) for r in op.liveliness().get("dtxd/*/alive", timeout=5) if r.ok]
+                assert alive == ["dtxd/arm1/alive"]
+                # The operator's command reaches arm1; arm2 sees none of it, nor arm1's telemetry.
+                op.put("dtxd/arm1/cmd/target", b'{"v": 1, "volume": 1.0, "in": 1.0}')
+                assert wait_for(lambda: targets, 10)
+                replies = [r for r in op.get("dtxd/arm1/status", timeout=5) if r.ok is not None]
+                assert len(replies) == 1  # answered through the router
+                assert not overheard
+                # arm1 asks the operator's clock (cmd/sync's query), and nobody answers for arm2 but arm2.
+                op.declare_queryable("dtxd/clock/play-1", lambda q: (q.reply(q.key_expr, b"{}"), q.drop()))
+                assert any(r.ok is not None for r in rogue.get("dtxd/clock/play-1", timeout=5))
+                rogue.declare_queryable("dtxd/arm2/status", lambda q: (q.reply(q.key_expr, b"fake"), q.drop()))
+                assert not [r for r in op.get("dtxd/arm2/status", timeout=2) if r.ok is not None]
+                token.undeclare()
+        finally:
+            arm1.close()
+    loop.call_soon_threadsafe(loop.stop)
+    serving.join(5)
+    loop.close()

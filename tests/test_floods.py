@@ -35,24 +35,6 @@ SECONDS = 5.0  # each window
 DEEP = "[" * 2000 + "]" * 2000  # the costliest bad put there is: 4 KB to scan for nesting
 BLOCK = zenoh.CongestionControl.BLOCK  # the client waits rather than drop: every put reaches the bridge
 
-FLOODER = """
-import sys, time
-import zenoh
-from dtxd.config import ZenohConfig
-from dtxd.transport import session_config
-endpoint, key, seconds, rate, kind = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5]
-payload = sys.argv[6].encode() if len(sys.argv) > 6 else None
-with zenoh.open(session_config(ZenohConfig(listen=(endpoint,)), client=True)) as s:
-    pub = s.declare_publisher(key) if kind == "put" else None
-    print("flooding", flush=True)
-    start, n = time.monotonic(), 0
-    while (now := time.monotonic() - start) < seconds:
-        while n < int(now * rate):
-            pub.put(payload) if pub is not None else list(s.get(key, timeout=2.0))
-            n += 1
-        time.sleep(0.002)
-"""
-
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
@@ -95,7 +77,7 @@ def _holds(idle: dict, flood: dict) -> bool:
 
 def _flooder(key: str, rate: float, kind: str, payload: str | None = None) -> subprocess.Popen:
     """A client process flooding dtxd/sim/<key> for SECONDS, started once its session is open."""
-    argv = [sys.executable, "-c", FLOODER, ZCFG.listen[0], f"dtxd/sim/{key}", str(SECONDS), str(rate), kind]
+    argv = [sys.executable, "-m", "benchmarks.flood", ZCFG.listen[0], f"dtxd/sim/{key}", str(SECONDS), str(rate), kind]
     proc = subprocess.Popen([*argv, *([payload] if payload else [])], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "flooding"
     return proc

@@ -254,7 +254,7 @@ def test_the_twin_cli_refuses_bad_arguments_in_one_line(args: list[str], problem
         cwd=ROOT,
         env=ENV,
     )
-    assert proc.returncode == 69, proc.stderr  # EX_UNAVAILABLE
+    assert proc.returncode == 2, proc.stderr  # argparse's usage error
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("python -m sim.dxl_twin: error:"), proc.stderr
     assert problem in lines[0]

@@ -67,7 +67,7 @@ def test_view_save_records_the_image_silhouette_joints_and_o_at_the_tick_rate(da
 
 
 @pytest.mark.slow
-def test_watch_and_view_say_so_and_exit_2_when_the_daemon_is_killed(daemon, tmp_path: Path) -> None:
+def test_watch_and_view_say_so_and_exit_69_when_the_daemon_is_killed(daemon, tmp_path: Path) -> None:
     cfg, proc, _ = daemon
     out, rrd = tmp_path / "watch.out", tmp_path / "until-killed.rrd"
     with out.open("w") as f, (tmp_path / "view.out").open("w") as g:
@@ -81,7 +81,7 @@ def test_watch_and_view_say_so_and_exit_2_when_the_daemon_is_killed(daemon, tmp_
         assert wait_for(lambda: out.read_text().count("\ntick ") >= seen + 25, 60), out.read_text()
         os.kill(proc.pid, signal.SIGKILL)  # no clean exit: its Zenoh link just drops, no token is withdrawn
         killed = time.monotonic()
-        assert watch.wait(timeout=15) == 2 and view.wait(timeout=15) == 2
+        assert watch.wait(timeout=15) == 69 and view.wait(timeout=15) == 69  # EX_UNAVAILABLE
         assert time.monotonic() - killed < 10
     finally:
         for p in (watch, view):

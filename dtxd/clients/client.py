@@ -83,11 +83,14 @@ def clock_of(session: zenoh.Session, robot: str, exchanges: int = CLOCK_EXCHANGE
     for _ in range(exchanges):
         t0 = time.time()
         replies = session.get(key, timeout=TIMEOUT)
-        reply = replies.recv() if replies is not None else None  # the first reply, as it comes
+        try:
+            reply = replies.recv()  # the first reply, as it comes
+        except zenoh.ZError:  # none: the query ended without one
+            break
         t1 = time.time()
         for _ in replies:  # the end of the query
             pass
-        if reply is None or reply.ok is None:
+        if reply.ok is None:
             break
         try:
             got.append((t0, parse_clock(reply.ok.payload.to_bytes()), t1))
