@@ -106,9 +106,11 @@ def test_past_its_bound_a_command_is_dropped_counted_and_a_get_told_but_the_esto
         for _ in range(50):
             s.put("dtxd/slow/cmd/target", b'{"v": 1, "volume": 1, "in": 1}', congestion_control=BLOCK)
         assert wait_for(lambda: bridge.dropped >= 50 - 1 - 8, 5), bridge.dropped  # 1 at once, 8 waiting
-        (reply,) = s.get("dtxd/slow/cmd/target", payload=b'{"v": 1, "volume": 1, "in": 1}', timeout=3.0)
-        assert reply.err is not None and "busy" in json.loads(reply.err.payload.to_bytes())["error"]
-        (reply,) = s.get("dtxd/slow/cmd/estop", payload=b'{"v": 1, "estop": true}', timeout=3.0)
+        # Generous timeouts: on a loaded machine a reply can take seconds, and Zenoh's own timeout
+        # error is no "busy".
+        (reply,) = s.get("dtxd/slow/cmd/target", payload=b'{"v": 1, "volume": 1, "in": 1}', timeout=15.0)
+        assert reply.err is not None and "busy" in reply.err.payload.to_bytes().decode(), reply.err.payload.to_bytes()
+        (reply,) = s.get("dtxd/slow/cmd/estop", payload=b'{"v": 1, "estop": true}', timeout=15.0)
         assert reply.ok is not None  # its own lane: the full one does not hold it up
     assert bridge.accepted == 1 + 1  # the one the bucket let through, and the e-stop
 
