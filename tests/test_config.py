@@ -142,3 +142,31 @@ def test_the_config_imports_without_torch_zenoh_or_pyrealsense2() -> None:
     check = f"import sys, dtxd.config; print(sorted({heavy} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", f"importing dtxd.config imported {out.stdout.strip()}"
+
+
+def test_relative_paths_in_a_config_file_resolve_against_its_folder(tmp_path: Path) -> None:
+    folder = tmp_path / "etc"
+    folder.mkdir()
+    text = '[daemon]\nmodel = "models/mine.pt"\nstate_dir = "state"\n[collect]\nout = "/data/runs"\n'
+    cfg = load(_write(folder, text))
+    assert cfg.daemon.model == str(folder / "models" / "mine.pt") and cfg.daemon.state_dir == str(folder / "state")
+    assert cfg.collect.out == "/data/runs"  # an absolute path stays as it is
+
+
+def test_the_default_model_is_the_shipped_one_inside_the_package() -> None:
+    from dtxd import assets
+
+    path = Path(Config().daemon.model)
+    assert path == assets.path(assets.DEFAULT_MODEL) and path.is_file() and path.is_absolute()
+
+
+def test_the_config_comes_from_the_option_then_dtxd_config(tmp_path: Path, monkeypatch) -> None:
+    from dtxd.cli import _parser, config_path
+
+    mine = _write(tmp_path, '[robot]\nid = "arm1"\n')
+    monkeypatch.setenv("DTXD_CONFIG", str(mine))
+    assert config_path(_parser().parse_args(["status"])) == mine
+    other = tmp_path / "other.toml"
+    assert config_path(_parser().parse_args(["--config", str(other), "status"])) == other
+    monkeypatch.delenv("DTXD_CONFIG")
+    assert config_path(_parser().parse_args(["status"])) in (None, Path("/etc/dtxd/dtxd.toml"))
