@@ -350,7 +350,9 @@ def test_the_fleet_acl_lets_each_robot_publish_only_under_its_own_key(tmp_path: 
                 assert not overheard
                 # arm1 asks the operator's clock (cmd/sync's query), and nobody answers for arm2 but arm2.
                 op.declare_queryable("dtxd/clock/play-1", lambda q: (q.reply(q.key_expr, b"{}"), q.drop()))
-                assert any(r.ok is not None for r in rogue.get("dtxd/clock/play-1", timeout=5))
+                # The queryable reaches the router asynchronously: ask until it answers.
+                asked = lambda: any(r.ok is not None for r in rogue.get("dtxd/clock/play-1", timeout=1))  # noqa: E731
+                assert wait_for(asked, 10)
                 rogue.declare_queryable("dtxd/arm2/status", lambda q: (q.reply(q.key_expr, b"fake"), q.drop()))
                 assert not [r for r in op.get("dtxd/arm2/status", timeout=2) if r.ok is not None]
                 token.undeclare()
