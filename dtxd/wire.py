@@ -272,8 +272,8 @@ def tick_documents(tick: dict) -> dict[str, dict]:
         "control": {k: v for k, v in tick.items() if k not in NOT_CONTROL_KEYS},
     }
     if tick["hit"]:
-        docs["event/hit"] = {"time": tick["time"], "volume": tick["measured"], "band_peak": tick["band_peak"]}
-        docs["event/hit"]["tick"] = tick["tick"]
+        hit = {"time": tick["time"], "volume": tick["measured"], "band_peak": tick["band_peak"], "tick": tick["tick"]}
+        docs["event/hit"] = hit
     return docs
 
 
