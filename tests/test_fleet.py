@@ -142,7 +142,8 @@ def fleet(tmp_path_factory):
                     rows = []
                     with contextlib.suppress(Exception):
                         rows = status_all(zcfg)
-                    return len(rows) == 2 and all(r.get("mode") == "run" for r in rows)
+                    # both clocks too: a new client's first query may reach the router before the route does
+                    return len(rows) == 2 and all(r.get("mode") == "run" and "offset" in r for r in rows)
 
                 ok = wait_for(running, 120)
                 assert ok, "\n".join(f"{n}: {p.read_text()[-1500:]}" for n, p in logs.items())
@@ -163,6 +164,7 @@ def test_two_arms_play_one_score_in_time_over_a_router(fleet, tmp_path: Path) ->
     cli, zcfg, session, logs = fleet
     parts = _score(tmp_path / "duo.mid")
     rows = {r["robot"]: r for r in status_all(zcfg)}  # `dtxd status --all` sees arm2's clock 0.3 s ahead
+    assert all("offset" in r for r in rows.values()), rows
     assert abs(rows["arm2"]["offset"] - 0.3) <= rows["arm2"]["uncertainty"] + 1e-3, rows
     assert abs(rows["arm1"]["offset"]) <= rows["arm1"]["uncertainty"] + 1e-3, rows
 
