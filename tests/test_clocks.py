@@ -22,6 +22,7 @@ from dtxd.cli import main
 from dtxd.clients.client import ClientError, clock_of, request, status_all
 from dtxd.clients.play import ClockServer
 from dtxd.config import Config, DaemonConfig, ZenohConfig
+from dtxd.control.task import SLEW, LockstepClock, WallClock
 from dtxd.daemon.clocks import Wall
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
@@ -193,3 +194,41 @@ def test_the_estimate_keeps_the_exchange_with_the_smallest_round_trip() -> None:
     assert offset == pytest.approx(101.001 - 100.2) and uncertainty == pytest.approx(0.001)
     with pytest.raises(ValueError):
         clock_offset([])
+
+
+def _phase(t: float, period: float) -> float:
+    """How far time t is past the nearest multiple of the period, in s (+-period/2)."""
+    return (t + period / 2) % period - period / 2
+
+
+def test_a_wall_clock_moves_its_ticks_onto_the_references_grid_a_tenth_of_a_period_at_a_time() -> None:
+    period, skew = 1 / 15, 0.031  # a reference 31 ms ahead of this machine: nearly half a period off its grid
+    clock = WallClock(lambda: time.time() + skew)
+    t, moves = time.monotonic(), []
+    for _ in range(10):
+        nxt = clock.align(t + period, period)
+        moves.append(nxt - t - period)
+        t = nxt
+    assert max(abs(m) for m in moves) <= SLEW * period + 1e-6
+    assert abs(_phase(t + time.time() - time.monotonic() + skew, period)) < 1e-4  # on the grid within 5 ticks
+    assert all(abs(m) < 1e-4 for m in moves[6:])  # ... and stays there
+    assert LockstepClock().align(0.37, period) == 0.37
+
+
+def test_after_a_sync_the_daemons_ticks_fall_on_the_senders_grid(daemon, session) -> None:
+    period, skew = 1 / daemon.trained.rate, -0.021  # the sender's clock: off the daemon's grid
+    clock = SkewedClock(session, "conductor", skew=skew)
+    try:
+        reply = _sync("conductor")
+    finally:
+        clock.close()
+    assert daemon.status()["clock"]["reference"] == "conductor"
+    time.sleep(1.0)  # the ticks move a tenth of a period at a time; a second is 15 of them
+    got: list[float] = []
+    sub = session.declare_subscriber("dtxd/sim/control", lambda s: got.append(json.loads(s.payload.to_bytes())["time"]))
+    try:
+        assert wait_for(lambda: len(got) >= 30, 10)
+    finally:
+        sub.undeclare()
+    off_grid = sorted(abs(_phase(t - reply["offset"], period)) for t in got)  # the tick times on the sender's clock
+    assert off_grid[len(off_grid) // 2] < 0.004, off_grid  # a sleep's wake-up late; unlocked, 17 ms on average

@@ -11,6 +11,7 @@ import concurrent.futures
 import io
 import json
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from dtxd.clients.client import watch
 from dtxd.config import ZenohConfig
 from dtxd.daemon.bridge import Bridge
 from dtxd.transport import session_config
-from dtxd.wire import dumps, parse_pattern, parse_target
+from dtxd.wire import dumps, parse_clock, parse_pattern, parse_target
 from tests.support.loopback import answered, free_port, wait_for, wait_subscribed
 
 LOCKED = Path(__file__).parent.parent / "systemd" / "zenoh-locked.json5"
@@ -207,3 +208,29 @@ def test_a_client_with_a_wrong_password_cannot_connect(daemon_side) -> None:
 def test_the_docs_show_the_shipped_file() -> None:
     body = "\n".join(line for line in LOCKED.read_text().splitlines() if not line.startswith("//"))
     assert body in (LOCKED.parent.parent / "docs" / "zenoh.md").read_text()
+
+
+def _answer_clock(session: zenoh.Session, sender: str):
+    """The sender's side of `cmd/sync`: dtxd/clock/<sender> answers its wall time."""
+    key = f"dtxd/clock/{sender}"
+    return session.declare_queryable(key, lambda q: q.reply(key, dumps({"time": time.time()})))
+
+
+def _daemon_asks(bridge: Bridge, key: str) -> tuple[float, bytes, float] | None:
+    """The daemon's query of a sender's clock, as `cmd/sync` makes it, on the bridge's loop."""
+    return asyncio.run_coroutine_threadsafe(bridge.ask(key, dumps({}).encode(), 1.0), bridge._loop).result(10)
+
+
+def test_the_operators_clock_answers_the_daemon_and_everyone_may_ask_the_daemons(daemon_side) -> None:
+    cfg, _, bridge = daemon_side
+    with _client(cfg, "operator", USERS["operator"]) as operator, _client(cfg, "viewer", USERS["viewer"]) as viewer:
+        op, fake = _answer_clock(operator, "op"), _answer_clock(viewer, "fake")
+        assert answered(operator, "dtxd/sim/status") and answered(viewer, "dtxd/sim/status")  # both declared
+        assert wait_for(lambda: _daemon_asks(bridge, "dtxd/clock/op") is not None, 5.0)
+        assert abs(parse_clock(_daemon_asks(bridge, "dtxd/clock/op")[1]) - time.time()) < 1.0
+        assert _daemon_asks(bridge, "dtxd/clock/fake") is None  # a viewer cannot pose as a sender
+        for client in (operator, viewer):
+            (reply,) = list(client.get("dtxd/sim/clock", timeout=3.0))
+            assert abs(parse_clock(reply.ok.payload.to_bytes()) - time.time()) < 1.0
+        op.undeclare()
+        fake.undeclare()

@@ -48,9 +48,19 @@ class Controller(Protocol):
         ...
 
 
-class WallClock:
-    """Host monotonic time: real time, through the drivers."""
+SLEW = 0.1  # of a period: the most a tick moves toward the reference grid per tick (no burst, no stall)
 
+
+@dataclass
+class WallClock:
+    """Host monotonic time: real time, through the drivers.
+
+    Its ticks are phase-locked to the multiples of the period on a reference clock (UNIX time by
+    default; a daemon's reference is the last synced sender's clock). Two arms on one reference
+    then tick together, so that a note asked of both lands on the same tick of each.
+    """
+
+    reference: Callable[[], float] = time.time
     lockstep = False
 
     def now(self) -> float:
@@ -58,6 +68,11 @@ class WallClock:
 
     def wait_until(self, t: float) -> None:
         time.sleep(max(0.0, t - time.monotonic()))
+
+    def align(self, t: float, period: float) -> float:
+        """Tick time t moved toward the nearest multiple of `period` on the reference, by at most SLEW of it."""
+        behind = (t + self.reference() - time.monotonic() + period / 2) % period - period / 2
+        return t - max(-SLEW * period, min(SLEW * period, behind))
 
 
 class LockstepClock:
@@ -73,6 +88,10 @@ class LockstepClock:
 
     def wait_until(self, t: float) -> None:
         self._t = max(self._t, t)
+
+    def align(self, t: float, period: float) -> float:
+        """Lockstep ticks are the grid itself."""
+        return t
 
 
 @dataclass(frozen=True)
@@ -101,7 +120,7 @@ class TickRecord:
 
     tick: int
     t: float  # s on the task's clock
-    time: float  # UNIX s
+    time: float  # UNIX s of the tick (its read), on the host clock
     mode: str  # run, safe, estop, error
     reason: str
     angle: list[float] | None  # None when the servos gave nothing
@@ -161,7 +180,7 @@ class ControlTask:
         self._applied = np.zeros(self.robot.motors)
         self._inputs_time = math.nan
         self._model_error = ""
-        self._o, self._hit = 0.0, False  # o of the tick before, for its onsets
+        self._o, self._hit = 0.0, False  # o of the tick before and whether it was an onset, for the onsets
         self._joints_before: tuple[np.ndarray, float] | None = None  # angles and read time, for the brake
         self._range_error = ""  # why this tick's angles are outside the physical range, '' when inside
         self._range_joints: tuple[int, ...] = ()  # the joints outside it, and its wording for them
@@ -176,7 +195,7 @@ class ControlTask:
             self.clock.wait_until(next_tick)
             self.tick(k, self.clock.now(), next_tick + period)
             k += 1
-            next_tick += period
+            next_tick = self.clock.align(next_tick + period, period)
             late = self.clock.now() - next_tick
             if late > 1e-6 * period:  # overrun: count the periods missed, skip ahead, never burst
                 skipped = math.floor(late / period) + 1
@@ -264,7 +283,7 @@ class ControlTask:
         """Plan the next period; nothing outside run (or a model fault, which retries every tick)."""
         self._model_error = ""
         o = obs.o if obs is not None else 0.0
-        self._hit, self._o = onsets([o], before=self._o).size > 0, o
+        self._hit, self._o = onsets([o], before=self._o, before_onset=self._hit).size > 0, o
         self.counters.hits += self._hit
         can_plan = obs is not None and (obs.mask is not None or not self.controller.needs_image)
         if self.mode in ("run", "error") and can_plan and not self.safety.estopped and not self._range_error:
@@ -285,7 +304,7 @@ class ControlTask:
         return TickRecord(
             tick=k,
             t=t,
-            time=time.time(),
+            time=time.time() - (now - t),  # the tick's own time, not the end of its update: ticks compare across arms
             mode=self.mode,
             reason=self.reason,
             angle=obs.angle.tolist() if obs is not None else None,

@@ -65,6 +65,7 @@ class Clocks:
         self.exchanges, self.timeout = exchanges, timeout
         self._offsets: collections.OrderedDict[str, Offset] = collections.OrderedDict()
         self._running = 0
+        self._reference = ("", 0.0)  # the last synced sender and its offset: the ticks' reference
 
     def offset(self, sender: str) -> float:
         """The daemon's clock minus `sender`'s: 0 for a sender never synced (its clock taken as ours)."""
@@ -82,6 +83,7 @@ class Clocks:
         finally:
             self._running -= 1
         self._offsets[sender] = measured
+        self._reference = (sender, measured.offset)
         self._offsets.move_to_end(sender)
         while len(self._offsets) > MAX_SENDERS:
             self._offsets.popitem(last=False)
@@ -111,10 +113,15 @@ class Clocks:
         offset, uncertainty = clock_offset(got)
         return Offset(offset, uncertainty, time.monotonic(), len(got))
 
+    def reference(self) -> float:
+        """The time on the clock the control ticks lock to: the last synced sender's, this daemon's before any."""
+        return self.wall() - self._reference[1]  # one tuple, set on the loop: safe to read from the control thread
+
     def status(self) -> dict:
         """The status document's "clock": the injected offset and each sender's offset, uncertainty and age."""
         now = time.monotonic()
         return {
             "injected_offset": self.wall.injected,
+            "reference": self._reference[0],  # whose clock the ticks lock to ('' for this daemon's)
             "senders": {s: o.as_dict(now) for s, o in self._offsets.items()},
         }

@@ -259,7 +259,7 @@ class Daemon:
         task = build_task(
             self.cfg,
             robot,
-            WallClock(),
+            WallClock(self.clocks.reference),  # two arms synced to one player tick together
             self.policy,
             safety=self.safety,
             timeline=self.timeline,
