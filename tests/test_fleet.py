@@ -1,225 +1,84 @@
-"""Two arms, one score, over a Zenoh router (issue 26).
+"""Two arms, one score, over a Zenoh router (issue 26); the router, its configs and its ACL.
 
-`dtxd router` and two `dtxd run --sim` daemons, `arm1` and `arm2`, as its clients on loopback;
-arm2's twin clock runs 0.3 s ahead (`--clock-offset 0.3`). `dtxd play` plays a two-part score
-written with mido (30 s at 120 bpm, 15 bars): `left` (arm1) on beat 1 of every bar, `right`
-(arm2) on beat 1 of the odd bars, together with arm1, and on beat 2 of the even bars, alone.
-
-Both daemons run without the camera twin (`[d435] enabled = false`): the shipped default model
-(type 1-) needs no image, and two daemons with their cameras do not fit beside the test on
-this 2-core machine (the servo twin's replies come late and the bus errs).
-
-The hits are taken from the daemons' own telemetry (`event/hit`, and `control` for the tick
-grid), their times brought back onto this machine's clock with the offset the test injected,
-not the one the daemons measured: what is checked is that the measured one did its job.
+The two-arm test runs the rig of benchmarks/fleet.py: `dtxd router` and two `dtxd run --sim`
+daemons, `arm1` and `arm2`, as its clients on loopback, arm2's twin clock 0.3 s ahead;
+`dtxd play` plays a two-part score written with mido (30 s at 120 bpm, 15 bars): `left`
+(arm1) on beat 1 of every bar, `right` (arm2) on beat 1 of the odd bars, together with arm1,
+and on beat 2 of the even bars, alone.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
 from pathlib import Path
 
-import mido
 import numpy as np
 import pytest
 import zenoh
 
+from benchmarks.fleet import OFFSETS, PARTS, PERIOD, part_result, play, running_fleet, spread
 from dtxd.clients.client import status_all
 from dtxd.config import ZenohConfig
 from dtxd.daemon.bridge import Bridge
-from dtxd.experiments.metrics import match
 from dtxd.router import open_router, router_config
 from dtxd.transport import ZenohConfigError, session_config
-from tests.support.loopback import free_port, wait_for, wait_subscribed
+from tests.support.loopback import free_port, listening, wait_for, wait_subscribed
 
-RATE = 15.0  # Hz: the shipped model's control rate
-PERIOD = 1 / RATE
-OFFSETS = {"arm1": 0.0, "arm2": 0.3}  # s: the twin clocks' injected offsets
-TPB = 480
 BARS = 15  # 2 s each at 120 bpm
-BEAT = 0.5  # s
-
-
-def _score(path: Path) -> dict[str, list[float]]:
-    """The two-part file; each part's note times, in s from the start."""
-    beats = {"left": [4 * k for k in range(BARS)], "right": [4 * k + (1 if k % 2 else 0) for k in range(BARS)]}
-    mid = mido.MidiFile(ticks_per_beat=TPB)
-    conductor = [mido.MetaMessage("set_tempo", tempo=500_000, time=0)]
-    conductor.append(mido.MetaMessage("time_signature", numerator=4, denominator=4, time=0))
-    mid.tracks.append(mido.MidiTrack(conductor))
-    for name, note in (("left", 36), ("right", 38)):
-        track, now = [mido.MetaMessage("track_name", name=name, time=0)], 0
-        for b in beats[name]:
-            track.append(mido.Message("note_on", channel=9, note=note, velocity=70, time=b * TPB - now))
-            track.append(mido.Message("note_on", channel=9, note=note, velocity=0, time=TPB // 4))
-            now = b * TPB + TPB // 4
-        mid.tracks.append(mido.MidiTrack(track))
-    mid.save(str(path))
-    return {name: [b * BEAT for b in bs] for name, bs in beats.items()}
-
-
-def _listening(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) == 0
-
-
-class Telemetry:
-    """Every hit and control tick of the robots, on this machine's clock (the injected offsets taken out)."""
-
-    def __init__(self, session: zenoh.Session, robots: list[str]) -> None:
-        self.hits = {r: [] for r in robots}  # (tick, time)
-        self.ticks = {r: [] for r in robots}  # (tick, time, target[0], overruns)
-        self._subs = []
-        for r in robots:
-            self._subs.append(session.declare_subscriber(f"dtxd/{r}/event/hit", self._on(r, self.hits)))
-            self._subs.append(session.declare_subscriber(f"dtxd/{r}/control", self._on(r, self.ticks)))
-
-    @staticmethod
-    def _on(robot: str, into: dict):
-        def callback(sample: zenoh.Sample) -> None:
-            doc = json.loads(sample.payload.to_bytes())
-            t = doc["time"] - OFFSETS[robot]
-            if "target" in doc:
-                into[robot].append((doc["tick"], t, doc["target"][0], doc["overruns"]))
-            else:
-                into[robot].append((doc["tick"], t))
-
-        return callback
-
-    def tick_at(self, robot: str, t: float) -> int:
-        """The tick of `robot` nearest to time t (this machine's clock)."""
-        ticks = np.array([(k, s) for k, s, _, _ in self.ticks[robot]])
-        return int(ticks[np.argmin(np.abs(ticks[:, 1] - t)), 0])
-
-    def targeted(self, robot: str) -> list[int]:
-        """The ticks the daemon put a target on (the first of the previous tick's horizon)."""
-        return sorted(k + 1 for k, _, first, _ in self.ticks[robot] if first > 0)
-
-    def overruns(self, robot: str, since: float, until: float) -> int:
-        """Periods the daemon's control missed between two times (a loaded machine's)."""
-        counts = [n for _, t, _, n in self.ticks[robot] if since <= t <= until]
-        return counts[-1] - counts[0] if counts else 0
 
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
-    """A router and the two daemons as its clients; the CLI's config file, and the logs."""
-    tmp = tmp_path_factory.mktemp("fleet")
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    zenoh_section = f'[zenoh]\nmode = "client"\nconnect = ["{endpoint}"]\n'
-    (tmp / "cli.toml").write_text(zenoh_section)
-    procs, logs = [], {}
-    with contextlib.ExitStack() as stack:
-        logs["router"] = tmp / "router.log"
-        argv = [sys.executable, "-m", "dtxd.cli", "router", "--listen", endpoint]
-        procs.append(subprocess.Popen(argv, stderr=stack.enter_context(logs["router"].open("w"))))
-        assert wait_for(lambda: _listening(port), 20), logs["router"].read_text()
-        for robot, offset in OFFSETS.items():
-            cfg = tmp / f"{robot}.toml"
-            state = tmp / "state"
-            cfg.write_text(
-                f'[robot]\nid = "{robot}"\n[daemon]\npattern = "off"\nstate_dir = "{state}"\n'
-                f"[d435]\nenabled = false\n{zenoh_section}"
-            )
-            logs[robot] = tmp / f"{robot}.log"
-            argv = [sys.executable, "-m", "dtxd.cli", "run", "--sim", "--config", str(cfg)]
-            argv += ["--clock-offset", str(offset)] if offset else []
-            procs.append(subprocess.Popen(argv, stderr=stack.enter_context(logs[robot].open("w"))))
-        zcfg = ZenohConfig(mode="client", connect=(endpoint,))
-        try:
-            with zenoh.open(session_config(zcfg, client=True)) as s:
-
-                def running() -> bool:
-                    rows = []
-                    with contextlib.suppress(Exception):
-                        rows = status_all(zcfg)
-                    # both clocks too: a new client's first query may reach the router before the route does
-                    return len(rows) == 2 and all(r.get("mode") == "run" and "offset" in r for r in rows)
-
-                ok = wait_for(running, 120)
-                assert ok, "\n".join(f"{n}: {p.read_text()[-1500:]}" for n, p in logs.items())
-                yield tmp / "cli.toml", zcfg, s, logs
-        finally:
-            for proc in reversed(procs):
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGTERM)
-            for proc in procs:
-                try:
-                    proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+    """The router and the two daemons as its clients, all in mode run."""
+    with running_fleet(tmp_path_factory.mktemp("fleet")) as f:
+        yield f
 
 
 @pytest.mark.slow
 def test_two_arms_play_one_score_in_time_over_a_router(fleet, tmp_path: Path) -> None:
-    cli, zcfg, session, logs = fleet
-    parts = _score(tmp_path / "duo.mid")
-    rows = {r["robot"]: r for r in status_all(zcfg)}  # `dtxd status --all` sees arm2's clock 0.3 s ahead
+    rows = {r["robot"]: r for r in status_all(fleet.zenoh)}  # `dtxd status --all` sees arm2's clock 0.3 s ahead
     assert all("offset" in r for r in rows.values()), rows
     assert abs(rows["arm2"]["offset"] - 0.3) <= rows["arm2"]["uncertainty"] + 1e-3, rows
     assert abs(rows["arm1"]["offset"]) <= rows["arm1"]["uncertainty"] + 1e-3, rows
 
-    seen = Telemetry(session, ["arm1", "arm2"])
-    argv = [sys.executable, "-m", "dtxd.cli", "play", str(tmp_path / "duo.mid"), "--config", str(cli)]
-    argv += ["--part", "left:arm1", "--part", "right:arm2"]
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout + done.stderr
-    start = float(re.search(r"start at (\d+\.\d+)", done.stdout)[1])
-    synced = {m[1]: float(m[2]) for m in re.finditer(r"(arm\d): clock ([-+]\d+\.\d+) s", done.stdout)}
-    assert synced["arm2"] == pytest.approx(0.3, abs=0.002) and synced["arm1"] == pytest.approx(0.0, abs=0.002)
-    assert wait_for(lambda: all(seen.ticks[r][-1][1] > start + 31 for r in OFFSETS), 10)  # the last note's reach
-
-    window = (start - 1.0, start + 2 * BARS + 0.5)  # the hits of the play
-    kept = {"start": start, "parts": parts, "hits": seen.hits, "ticks": seen.ticks, "play": done.stdout}
+    p = play(fleet, tmp_path, BARS)
+    assert p.synced["arm2"] == pytest.approx(0.3, abs=0.002) and p.synced["arm1"] == pytest.approx(0.0, abs=0.002)
+    kept = {"start": p.start, "parts": p.parts, "hits": p.seen.hits, "ticks": p.seen.ticks, "play": p.stdout}
     (tmp_path / "telemetry.json").write_text(json.dumps(kept))  # for a failure's post-mortem
-    overruns = {r: seen.overruns(r, *window) for r in OFFSETS}
-    landed: dict[str, dict[float, float]] = {}  # robot -> note time -> hit time
-    report = []
-    for robot, part, other in (("arm1", "left", "right"), ("arm2", "right", "left")):
-        notes = [start + t for t in parts[part]]
-        wanted = [seen.tick_at(robot, t) for t in notes]
-        hits = [(k, t) for k, t in seen.hits[robot] if window[0] < t < window[1]]
-        pairs = match(np.array(wanted), np.array([k for k, _ in hits]), tolerance=1)
-        precision, recall = len(pairs) / max(1, len(hits)), len(pairs) / len(wanted)
-        f1 = 2 * precision * recall / (precision + recall) if pairs else 0.0
-        report.append(
-            f"{robot}: F1 {f1:.2f} (precision {precision:.2f}, recall {recall:.2f}, {len(hits)} hits; "
-            f"{overruns[robot]} overruns in the play)"
-        )
+    results = {robot: part_result(p, robot) for robot in OFFSETS}
+    report = [
+        f"{robot}: F1 {r.f1:.2f} (precision {r.precision:.2f}, recall {r.recall:.2f}, {r.hits} hits; "
+        f"{p.seen.overruns(robot, *p.window)} overruns in the play)"
+        for robot, r in results.items()
+    ]
+    for robot, other in (("arm1", "arm2"), ("arm2", "arm1")):
         # The daemon put no target on the other part's notes, and struck none.
-        targeted = set(seen.targeted(robot))
-        alone = [start + t for t in parts[other] if t not in parts[part]]
-        assert not {seen.tick_at(robot, t) for t in alone} & targeted, f"{robot} was asked for the other part"
-        assert not {seen.tick_at(robot, t) + d for t in alone for d in (-1, 0, 1)} & {k for k, _ in hits}, (
+        mine, theirs = p.parts[PARTS[robot]], p.parts[PARTS[other]]
+        alone = [p.start + t for t in theirs if t not in mine]
+        assert not {p.seen.tick_at(robot, t) for t in alone} & set(p.seen.targeted(robot)), f"{robot} asked: other part"
+        struck = {k for k, t in p.seen.hits[robot] if p.window[0] < t < p.window[1]}
+        assert not {p.seen.tick_at(robot, t) + d for t in alone for d in (-1, 0, 1)} & struck, (
             f"{robot} struck on the other part's notes"
         )
-        by_tick, note_of = dict(hits), dict(zip(wanted, parts[part], strict=True))
-        landed[robot] = {note_of[w]: by_tick[h] for w, h in pairs}  # note time in the score -> onset time
-        assert f1 >= 0.9, report
-    together = sorted(set(landed["arm1"]) & set(landed["arm2"]))
-    spread = [landed["arm2"][t] - landed["arm1"][t] for t in together]
-    within = sum(abs(d) <= PERIOD for d in spread)
+        assert results[robot].f1 >= 0.9, report
+    apart = spread(results)
+    # The two grids are locked to the player's clock: onsets are whole ticks apart, give or take a wake-up.
+    within = sum(abs(d) < 1.5 * PERIOD for d in apart)
+    shared = set(p.parts["left"]) & set(p.parts["right"])
     report.append(
-        f"together: {len(together)} of {len(set(parts['left']) & set(parts['right']))} notes landed on both, "
-        f"{within} of them within +-1 tick of each other; arm2 - arm1 onset {1e3 * np.mean(spread):+.1f} ms mean, "
-        f"{1e3 * np.median(np.abs(spread)):.1f} ms median, {1e3 * np.max(np.abs(spread)):.1f} ms worst"
+        f"together: {len(apart)} of {len(shared)} notes landed on both, {within} of them within +-1 tick of "
+        f"each other; arm2 - arm1 onset {1e3 * np.mean(apart):+.1f} ms mean, "
+        f"{1e3 * np.median(np.abs(apart)):.1f} ms median, {1e3 * np.max(np.abs(apart)):.1f} ms worst"
     )
     print("\n".join(report))
-    # Each arm strikes on its own tick grid, whose phase is the daemon's: two onsets on their notes'
-    # nearest ticks are less than a tick apart, one a tick early or late makes up to two.
-    assert len(together) >= 6 and within >= 0.75 * len(together), report
-    assert max(abs(d) for d in spread) <= 2 * PERIOD, report
+    assert len(apart) >= 6 and within == len(apart), report
     for robot in OFFSETS:
-        assert "Traceback" not in logs[robot].read_text()
+        assert "Traceback" not in fleet.logs[robot].read_text()
 
 
 def test_a_router_client_listens_on_nothing_and_needs_a_router() -> None:
@@ -272,7 +131,7 @@ def test_dtxd_router_runs_until_sigterm_and_routes(tmp_path: Path) -> None:
     with log.open("w") as err:
         proc = subprocess.Popen([sys.executable, "-m", "dtxd.cli", "router", "--listen", endpoint], stderr=err)
     try:
-        assert wait_for(lambda: _listening(port), 20), log.read_text()
+        assert wait_for(lambda: listening(port), 20), log.read_text()
         zcfg = ZenohConfig(mode="client", connect=(endpoint,))
         got = threading.Event()
         with zenoh.open(session_config(zcfg, client=True)) as a, zenoh.open(session_config(zcfg, client=True)) as b:

@@ -3,28 +3,11 @@ that has reached its publisher, among others) instead of sleeping for a guess at
 
 from __future__ import annotations
 
-import socket
-import time
-from collections.abc import Callable
-
 import zenoh
 
+from benchmarks.loopback import free_port, listening, wait_for
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(cond: Callable[[], bool], seconds: float = 10.0) -> bool:
-    """Poll `cond` every 20 ms until it holds (True) or `seconds` pass (False)."""
-    deadline = time.monotonic() + seconds
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.02)  # the poll interval
-    return True
+__all__ = ["answered", "free_port", "listening", "wait_for", "wait_matched", "wait_routed", "wait_subscribed"]
 
 
 def wait_matched(publisher: zenoh.Publisher, seconds: float = 10.0) -> bool:
