@@ -26,6 +26,8 @@ BENCHMARKS = (
     "daemon_soak",
     "loaded_soak",
     "fault_suite",
+    "ranking",
+    "ensemble_timing",
 )
 
 

@@ -35,7 +35,7 @@ def _describe(run: Run, calibration: SoundCalibration, rate: float) -> dict:
     """What the babbling did: hits, loudness, the arm's range and speed, steps lost."""
     a = run.arrays
     o = calibration.task_state(a["v"])
-    first = onsets(o)  # the ticks where o rises from 0
+    first = onsets(o)  # the ticks where a hit begins
     minutes = run.n_steps / rate / 60.0
     dt = np.diff(a["time"])
     return {

@@ -17,6 +17,7 @@ from dtxd.daemon.logs import set_level as set_log_level
 from dtxd.daemon.logs import setup as setup_logging
 
 TYPES_ALL = ("1-", "2-", "3-", "1+", "2+", "3+")
+VARY_HELP = "with --lockstep: a twin varied by the seed (gear losses, link stiffness, drum place, noise; hardware.md)"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -78,6 +79,7 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--models", type=Path, help="folder of the dtxnet-<type>.pt (default: the shipped ones)")
     ev.add_argument("--out", type=Path, default=Path("eval"), help="table, JSON and plots (default eval/)")
     ev.add_argument("--oracle-samples", type=int, default=32, help="world rollouts per tick of the oracle (32)")
+    ev.add_argument("--vary", action="store_true", help=VARY_HELP)
     ev.add_argument(
         "--rerun",
         nargs="?",
@@ -85,6 +87,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="record each run as .rrd (rerun): into folder PATH (default OUT/rerun/), or file PATH.rrd for one run",
     )
+
+    rank = sub.add_parser("rank", help="how well checkpoints rank command sequences against the twin's truth")
+    rank.add_argument("checkpoints", type=Path, nargs="+", metavar="CHECKPOINT", help="DTXNET checkpoints to score")
+    rank.add_argument("--seed", type=int, default=0, help="first seed of the visiting runs (default 0)")
+    rank.add_argument("--seeds", type=int, default=3, help="visiting runs: seed, seed + 1, ... (default 3)")
+    rank.add_argument("--states", type=int, default=40, help="branched states per seed (default 40)")
+    rank.add_argument("--jobs", type=int, help="seeds side by side, in processes of their own (default: one per CPU)")
+    rank.add_argument("--json", type=Path, metavar="OUT", help="write the whole document, every state's figures too")
 
     target = sub.add_parser("target", help="schedule a hit, or clear the schedule (client of a running daemon)")
     target.add_argument("--volume", type=float, help="task state o of the hit, 0..2 (with --in or --at)")
@@ -164,6 +174,7 @@ def _parser() -> argparse.ArgumentParser:
     collect.add_argument(
         "--noise", type=float, default=0.0, help="with --controller: N m of Gaussian exploration noise"
     )
+    collect.add_argument("--vary", action="store_true", help=VARY_HELP)
     collect.add_argument(
         "--rerun",
         nargs="?",
@@ -181,6 +192,9 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--type", default="3+", help="1-, 2-, 3-, 1+, 2+, 3+ or all (default 3+)")
     train.add_argument("--epochs", type=int, help="default [train] epochs = 100")
     train.add_argument("--seed", type=int, help="default [train] seed")
+    train.add_argument(
+        "--history", type=int, help="ticks of s, o, u f_init sees, beyond the paper (default [train] history = 1)"
+    )
     train.add_argument("--out", type=Path, default=Path("models"), help="checkpoints and report (default models/)")
     train.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     return p
@@ -235,7 +249,7 @@ def _sim_is_run(argv: list[str]) -> list[str]:
 # The subcommands of _parser (tests/test_bad_input.py checks that they agree).
 _COMMANDS = frozenset(
     {"run", "demo", "eval", "target", "pattern", "estop", "status", "watch", "view", "scan", "collect", "calibrate"}
-    | {"train", "servo", "cameras", "service", "play", "router"}
+    | {"train", "servo", "cameras", "service", "play", "router", "rank"}
 )
 
 
@@ -279,6 +293,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         "calibrate": _calibrate,
         "train": _train,
         "eval": _eval,
+        "rank": _rank,
         "target": _client,
         "pattern": _client,
         "estop": _client,
@@ -414,8 +429,26 @@ def _eval(args: argparse.Namespace) -> int:
         args.lockstep,
         jobs,
         args.rerun,
+        args.vary,
     )
     print((args.out / "results.md").read_text())
+    return 0
+
+
+def _rank(args: argparse.Namespace) -> int:
+    import json
+
+    from dtxd.experiments.ranking import rank, table
+
+    if args.seeds < 1 or args.states < 1:
+        raise ValueError(f"--seeds and --states must be >= 1, got {args.seeds} and {args.states}")
+    jobs = args.jobs if args.jobs is not None else os.cpu_count() or 1
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    doc = rank(_load_config(args), [str(c) for c in args.checkpoints], seeds, args.states, jobs)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(doc, indent=2) + "\n")
+    print(table(doc))
     return 0
 
 
@@ -516,7 +549,7 @@ def _collect(args: argparse.Namespace) -> int:
     rerun = rrd_path(args.rerun, out.with_suffix(".rrd"), out.stem) if args.rerun is not None else None
     out.parent.mkdir(parents=True, exist_ok=True)
     with progress.ticks("collect") as show, _warm_up_of(args.controller):
-        collect(cfg, out, args.sim, args.steps, show, args.lockstep, rerun, control)
+        collect(cfg, out, args.sim, args.steps, show, args.lockstep, rerun, control, args.vary)
     print(out)
     if rerun is not None:
         print(rerun)
@@ -550,7 +583,7 @@ def _train(args: argparse.Namespace) -> int:
     if bad:
         raise ValueError(f"--type must be one of {', '.join(TYPES_ALL)} or all, got {args.type}")
     train_cfg = dataclasses.replace(cfg.train, device=args.device)
-    for key in ("epochs", "seed"):
+    for key in ("epochs", "seed", "history"):
         if getattr(args, key) is not None:
             train_cfg = dataclasses.replace(train_cfg, **{key: getattr(args, key)})
     calibration = cfg.sound.calibration()

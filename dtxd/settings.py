@@ -95,6 +95,7 @@ INT_RANGES: dict[str, tuple[int, int, str]] = {
     "train.batch_size": (1, 65_536, "windows"),
     "train.seed": _SEED,
     "train.threads": (1, 256, ""),
+    "train.history": (1, 64, "ticks"),
     "control.T_control": (2, 1000, "steps"),
     "control.N1": (1, 1000, ""),  # ControlConfig refuses 1 with its own message
     "control.N2": (1, 1000, ""),

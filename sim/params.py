@@ -22,6 +22,7 @@ class ServoParams:
     no_load_speed: float = 77.0 * 2.0 * math.pi / 60.0  # rad/s at 12 V
     damping: float = 0.012  # N m s/rad, gear train viscous loss
     frictionloss: float = 0.025  # N m, gear train dry friction
+    current_noise: float = 0.0  # N m, std of the current sensor's noise on the torque reading (0: exact)
     mass: float = 0.082  # kg
     size: tuple[float, float, float] = (0.0285, 0.0465, 0.034)  # m, W x D x H
 

@@ -25,6 +25,8 @@ MOTORS = ("shoulder", "elbow")
 STICK_GEOMS = ("stick", "mallet")
 # Contacts that break for less than this are one strike (solver chatter), not a bounce.
 CONTACT_DEBOUNCE = 0.005  # s
+# The current sensors' noise has a generator of its own, so the drum's noise stays that of the seed.
+SENSOR_STREAM = 1
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,7 @@ class World:
         self.data.qvel[self._motor_v] = velocity
         mujoco.mj_forward(self.model, self.data)
         self._synth = DrumSynth(self.params.sound, np.random.default_rng(self.seed))
+        self._sensor_rng = np.random.default_rng([self.seed, SENSOR_STREAM])
         self._audio: list[np.ndarray] = []
         self.impacts: list[ImpactEvent] = []
         self._touching = False
@@ -111,6 +114,7 @@ class World:
         """
         mujoco.mj_copyData(self.data, self.model, other.data)
         self._synth = copy.deepcopy(other._synth)
+        self._sensor_rng = copy.deepcopy(other._sensor_rng)
         self._audio = []
         # A strike still in contact keeps adding impulse to the newest event.
         self.impacts = [dataclasses.replace(other.impacts[-1])] if other.impacts else []
@@ -183,13 +187,16 @@ class World:
 
     # -- sensors ---------------------------------------------------------------------------
     def joint_state(self) -> JointState:
-        """Motor-side angle, velocity and torque of shoulder and elbow (no link bending in them)."""
+        """Motor-side angle, velocity and torque of shoulder and elbow (no link bending in them).
+
+        The torque is the current sensors' reading: with `ServoParams.current_noise`, noisy.
+        """
         d = self.data
-        return JointState(
-            angle=d.qpos[self._motor_q].copy(),
-            velocity=d.qvel[self._motor_v].copy(),
-            torque=d.actuator_force.copy(),
-        )
+        torque = d.actuator_force.copy()
+        noise = self.params.servo.current_noise
+        if noise > 0:  # nothing drawn on the nominal twin, whose readings are exact
+            torque += noise * self._sensor_rng.standard_normal(torque.shape)
+        return JointState(angle=d.qpos[self._motor_q].copy(), velocity=d.qvel[self._motor_v].copy(), torque=torque)
 
     def pull_audio(self) -> np.ndarray:
         """All microphone samples produced since the last pull (float32, 48 kHz)."""

@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -25,6 +23,7 @@ from dtxd.offline.collect import collect
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate
 from sim.world import World
+from tests.support.loopback import wait_for
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -50,34 +49,34 @@ class _Collection:
     """`dtxd collect --sim` in real time, started as soon as the session knows a test needs it.
 
     It takes a minute of real time, most of it waiting on the 15 Hz clock: the tests that need it
-    run last (see pytest_collection_modifyitems), so the others run beside it.
+    run last (see pytest_collection_modifyitems), so the others run beside it. Under pytest-xdist
+    the first worker that needs it starts it in a folder all workers share, and its killer writes
+    the steps flushed to `flushed` there for the others to read.
     """
 
-    def __init__(self, kill_at: int, timeout: float = 150.0) -> None:
-        self.folder = Path(tempfile.mkdtemp(prefix="dtxd-collect-"))
-        self.path, self.log = self.folder / "babble.zarr", self.folder / "collect.log"
+    def __init__(self, folder: Path, kill_at: int, timeout: float = 150.0) -> None:
+        self.folder = folder
+        self.path, self.log, self.result = folder / "babble.zarr", folder / "collect.log", folder / "flushed"
         with self.log.open("w") as err:
             argv = [sys.executable, "-m", "dtxd.cli", "collect", "--sim", "--steps", "4500", "--out", str(self.path)]
             self.proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err)
-        self.flushed = 0
         self._killer = threading.Thread(target=self._kill_at, args=(kill_at, timeout), daemon=True)
         self._killer.start()
 
     def _kill_at(self, steps: int, timeout: float) -> None:
         """SIGKILL once `steps` are flushed (or at the timeout), whenever a test asks for the run."""
-        deadline = time.monotonic() + timeout
+        deadline, flushed = time.monotonic() + timeout, 0
         try:
-            while self.flushed < steps and time.monotonic() < deadline and self.proc.poll() is None:
+            while flushed < steps and time.monotonic() < deadline and self.proc.poll() is None:
                 time.sleep(0.5)  # polls the dataset's own counter, which the writer updates every flush
                 if (self.path / "zarr.json").exists():
-                    self.flushed = int(zarr.open_group(str(self.path), mode="r").attrs.get("n_steps", 0))
+                    flushed = int(zarr.open_group(str(self.path), mode="r").attrs.get("n_steps", 0))
         finally:
             self.stop()
+            self.result.write_text(f"{flushed} {self.proc.returncode}")
 
-    def wait(self) -> int:
-        """The steps flushed before the kill."""
+    def wait(self) -> None:
         self._killer.join()
-        return self.flushed
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -88,14 +87,22 @@ class _Collection:
 _collection: _Collection | None = None
 
 
+def _shared_folder(config: pytest.Config) -> Path:
+    """The killed collection's folder: under the run's temporary root, the same for every xdist worker."""
+    root = config._tmp_path_factory.getbasetemp()
+    return (root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root) / "killed-collection"
+
+
 def _needs_collection(item: pytest.Item) -> bool:
     return "killed_run" in getattr(item, "fixturenames", ())
 
 
 @pytest.hookimpl(trylast=True)
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The tests on the killed collection last, so that it runs beside the rest."""
-    items.sort(key=_needs_collection)  # stable: the order within each group is kept
+    """The files with slow tests first, so that xdist's workers end together, each file's tests
+    together; those on the killed collection last, so that it runs beside the rest."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: (_needs_collection(item), item.path not in slow_files))  # stable
 
 
 def pytest_itemcollected(item: pytest.Item) -> None:
@@ -106,24 +113,34 @@ def pytest_itemcollected(item: pytest.Item) -> None:
 
 def pytest_collection_finish(session: pytest.Session) -> None:
     global _collection
-    if any(_needs_collection(item) for item in session.items):
-        _collection = _Collection(KILL_AT)
+    if not any(_needs_collection(item) for item in session.items):
+        return
+    folder = _shared_folder(session.config)
+    try:
+        folder.mkdir()  # atomic: one worker of an xdist run owns the collection
+    except FileExistsError:
+        return
+    _collection = _Collection(folder, KILL_AT)
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
-    if _collection is not None:
+    if _collection is None:
+        return
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        _collection.wait()  # another worker may still wait for it
+    else:
         _collection.stop()
-        shutil.rmtree(_collection.folder, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
-def killed_run() -> tuple[Path, int]:
+def killed_run(pytestconfig: pytest.Config) -> tuple[Path, int]:
     """A run of `dtxd collect --sim` killed with SIGKILL; its path and the steps flushed before."""
-    assert _collection is not None, "the collection starts when the session's tests are known"
-    flushed = _collection.wait()
-    log = _collection.log.read_text()[-2000:]
-    assert flushed >= KILL_AT, f"collection stopped early (rc {_collection.proc.returncode}): {log}"
-    return _collection.path, flushed
+    folder = _shared_folder(pytestconfig)
+    assert wait_for(lambda: (folder / "flushed").exists(), 200), "the collection starts when the tests are known"
+    flushed, rc = (folder / "flushed").read_text().split()
+    log = (folder / "collect.log").read_text()[-2000:]
+    assert int(flushed) >= KILL_AT, f"collection stopped early (rc {rc}): {log}"
+    return folder / "babble.zarr", int(flushed)
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from dtxd.dtxnet.checkpoint import Checkpoint, CheckpointError
+from dtxd.dtxnet.checkpoint import ADDED, Checkpoint, CheckpointError
 from dtxd.dtxnet.model import DTXNetConfig
 from dtxd.dtxnet.train import TrainConfig
 from dtxd.perception.image import ImageConfig
@@ -53,8 +53,9 @@ def _cases() -> list[tuple[str, str, object, str]]:
     add("model_config.bogus", "model_config.bogus", empty=[0], missing=False)
     for section, cls in (("image_config", ImageConfig), ("train_config", TrainConfig)):
         add(section, section, empty=[{}, []], missing=section == "train_config")
+        added = ADDED.get(section.removesuffix("_config"), {})  # older checkpoints lack these: not damage
         for f in dataclasses.fields(cls):
-            add(f"{section}.{f.name}", f"{section}.{f.name}", empty=["", []])
+            add(f"{section}.{f.name}", f"{section}.{f.name}", empty=["", []], missing=f.name not in added)
         add(f"{section}.bogus", f"{section}.bogus", empty=[0], missing=False)
     add("calibration", "calibration", empty=[{}, []])
     for key in ("v_thre", "v_ref"):

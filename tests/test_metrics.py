@@ -53,7 +53,7 @@ def test_onsets_of_a_stream_continue_from_the_tick_before() -> None:
     o = [0.2, 0.1, 0, 0, 1.0, 0.3, 0, 0.5]
     ticks = [k for k, x in enumerate(o) if onsets([x], before=o[k - 1] if k else 0.0).size]
     assert ticks == onsets(np.array(o)).tolist()
-    assert onsets([0.3, 0.0], before=0.2).tolist() == []
+    assert onsets([0.1, 0.0], before=0.2).tolist() == []  # the drum still rings from the tick before
 
 
 def test_matching_is_within_one_step_nearest_first_and_one_to_one() -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections import deque
 
 import numpy as np
 
@@ -20,19 +22,62 @@ def _hold(u: np.ndarray, horizon: int) -> ControlStep:
     return ControlStep(seq[0].copy(), seq, np.zeros(horizon), float("nan"), 0.0, seq[None], seq[None])
 
 
+class TickHistory:
+    """The last K ticks as a history-K DTXNET's f_init reads them: [s(tau); o(tau); u(tau-1)] each.
+
+    The rows are built exactly as dtxd.dtxnet.data builds a window's. Until K ticks have been
+    seen (a run's start, after a pause or a skipped tick) the oldest row is repeated and the
+    command before the first is zero: an arm at rest, as every run starts.
+    """
+
+    def __init__(self, ticks: int, motors: int, period: float | None) -> None:
+        self.ticks, self._motors = ticks, motors
+        self._gap = 1.5 * period if period else math.inf  # a longer wait between ticks skipped one
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget every tick."""
+        self._rows: deque[np.ndarray] = deque(maxlen=self.ticks)
+        self._u_before, self._t = np.zeros(self._motors), -math.inf
+
+    def push(self, obs: Observation, applied: np.ndarray) -> np.ndarray:
+        """Add tick t with the command `applied` from it on; the (K, tick_dim) rows of t-K+1..t."""
+        if obs.t - self._t > self._gap:
+            self.clear()
+        self._rows.append(np.concatenate([obs.joints, [obs.o], self._u_before]))
+        self._u_before, self._t = np.asarray(applied, dtype=float).copy(), obs.t
+        pad = [self._rows[0]] * (self.ticks - len(self._rows))
+        return np.stack([*pad, *self._rows])
+
+
 class BPTTControl:
     """Control by backpropagation through time (paper Sec. II-D, Eq. 5): DTXNET optimises u over T_control."""
 
     def __init__(self, optimiser: DTXNetController) -> None:
         self.optimiser = optimiser
-        self.name = f"DTXNET {optimiser.model.config.type}"
-        self.needs_image = optimiser.model.config.uses_image
+        m = optimiser.model.config
+        self.name = f"DTXNET {m.type}" + (f" history {m.history}" if m.history > 1 else "")
+        self.needs_image = m.uses_image
+        rate = optimiser.checkpoint.control_rate
+        self.history = TickHistory(m.history, m.command_dim, 1.0 / rate if rate else None) if m.history > 1 else None
 
     def reset(self) -> None:
+        """Forget the plan and the ticks seen: control pauses, and the ticks of the pause are not seen."""
         self.optimiser.reset()
+        if self.history is not None:
+            self.history.clear()
 
     def step(self, obs: Observation, horizon: np.ndarray, applied: np.ndarray) -> ControlStep:
-        return self.optimiser.step(obs.joints, obs.dtxnet_image, horizon)
+        return self.optimiser.step(obs.joints, obs.dtxnet_image, horizon, self.observe(obs, applied))
+
+    def hold(self, obs: Observation, applied: np.ndarray) -> None:
+        """A tick another command drives (the ready hold): forget the plan, keep the tick in the history."""
+        self.optimiser.reset()
+        self.observe(obs, applied)
+
+    def observe(self, obs: Observation, applied: np.ndarray) -> np.ndarray | None:
+        """The history rows up to this tick, None for the paper's model (history 1)."""
+        return None if self.history is None else self.history.push(obs, applied)
 
 
 class Babbling:
@@ -86,7 +131,7 @@ class Ready:
     def step(self, obs: Observation, horizon: np.ndarray, applied: np.ndarray) -> ControlStep:
         if np.any(np.asarray(horizon) > 0):
             return self.inner.step(obs, horizon, applied)
-        self.inner.reset()  # the next plan starts afresh, not from a sequence the hold has overridden
+        self.inner.hold(obs, applied)  # the next plan starts afresh, not from a sequence the hold has overridden
         kp, kd = self._gains
         u = np.clip(kp * (self._pose - obs.angle) - kd * obs.velocity, *self._u_limit)
         return _hold(u, len(horizon))

@@ -129,7 +129,7 @@ class TickRecord:
     command: list[float]  # N m written this tick
     measured: float  # o
     band_peak: float  # v
-    hit: bool  # a hit onset this tick (o rose from 0)
+    hit: bool  # a hit onset this tick (dtxd.perception.task.onsets: from silence, or on a ringing drum)
     target: list[float]  # the horizon o_target(1..T_control)
     predicted: list[float] | None  # the plan's o(1..T_control); None when nothing was planned
     loss: float | None

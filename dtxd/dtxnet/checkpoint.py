@@ -22,7 +22,13 @@ FORMAT = "dtxd-dtxnet"
 VERSION = 1
 REQUIRED = ("format", "version", "model_config", "state_dict", "normalisation", "calibration", "train_config")
 # Bounds of the model's sizes: a hidden size of 10**400 would otherwise reach torch's allocator.
-MODEL_SIZES = {"joint_dim": (1, 64), "command_dim": (1, 16), "hidden": (1, 4096), "task_dim": (1, 16)}
+MODEL_SIZES = {
+    "joint_dim": (1, 64),
+    "command_dim": (1, 16),
+    "hidden": (1, 4096),
+    "task_dim": (1, 16),
+    "history": (1, 64),
+}
 NORM_BOUND = 1e6  # |mean| and std of a joint state (rad, rad/s, N m): beyond it, float32 and sense end
 
 
@@ -187,6 +193,8 @@ def _calibration(path: Path, value: object) -> SoundCalibration:
 
 
 SECTIONS = {"image": ImageConfig, "train": TrainConfig}  # the config sections a checkpoint stores
+# Keys added after checkpoints first stored their section, with the value every older one was trained with.
+ADDED = {"train": {"history": 1}}
 
 
 def _settings(path: Path, data: dict, field: str, section: str) -> object:
@@ -195,6 +203,8 @@ def _settings(path: Path, data: dict, field: str, section: str) -> object:
         return checked(str(path), section, SECTIONS[section], {})
     value = data[field]
     table = {k: list(v) if isinstance(v, tuple) else v for k, v in value.items()} if isinstance(value, dict) else value
+    if isinstance(table, dict):
+        table = ADDED.get(section, {}) | table
     try:
         settings = checked(str(path), section, SECTIONS[section], table, label=field)
     except ConfigError as exc:
@@ -246,6 +256,11 @@ class Checkpoint:
         self.calibration = _calibration(self.path, data["calibration"])
         self.image_config = _settings(self.path, data, "image_config", "image")
         self.train_config = _settings(self.path, data, "train_config", "train")
+        if self.train_config.history != config.history:
+            raise CheckpointError(
+                f"{self.path}: train_config.history = {self.train_config.history} differs from "
+                f"model_config.history = {config.history}: the weights fit the model's"
+            )
         self.control_rate = _control_rate(self.path, data.get("control_rate"))
         data["datasets"] = _datasets(self.path, data.get("datasets", []))
         self.model = _model(self.path, config, data["state_dict"])

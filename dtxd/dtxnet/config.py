@@ -34,9 +34,11 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2  # torch CPU threads: this machine's 2 cores
     device: str = "cpu"  # or "cuda"; deterministic only on the CPU
+    history: int = 1  # ticks of s, o, u f_init sees (beyond the paper; 1: the paper's s(t) alone)
 
     def __post_init__(self) -> None:
-        if self.T_train < 1 or self.epochs < 1 or self.batch_size < 1 or not 0 < self.train_fraction < 1:
+        bad_sizes = self.T_train < 1 or self.epochs < 1 or self.batch_size < 1 or self.history < 1
+        if bad_sizes or not 0 < self.train_fraction < 1:
             raise ValueError(f"bad training config: {self}")
 
 

@@ -1,6 +1,7 @@
 """Real-time control by DTXNET (paper Sec. II-D): one period of the optimisation, steps a-f.
 
-a. h(0) = f_init(s_init(t)).
+a. h(0) = f_init(s_init(t)) (eq. 1); with a history of K > 1 ticks (beyond the paper),
+   s_init(t) is the K rows [s; o; u(tau-1)] of tau = t-K+1..t (dtxd.dtxnet.model).
 b. Candidates: the previous optimised sequence shifted by one step (its last command
    repeated), and N1 - 1 constant sequences splitting [u_min, u_max] evenly.
 c. Roll each out T_control steps, predicting o only (f_robot is skipped).
@@ -73,42 +74,67 @@ class DTXNetController:
     def _warm_up(self) -> None:
         """Plan once on a zero state and forget it: torch's first call is slow enough to overrun the first tick."""
         m = self.model.config
-        joints = self.checkpoint.normalisation.invert(np.zeros(m.joint_dim, np.float32)) if m.uses_joints else None
+        resting = self.checkpoint.normalisation.invert(np.zeros(m.joint_dim, np.float32))
+        joints = resting if m.uses_joints else None
         image = np.zeros((3, IMAGE_SIZE, IMAGE_SIZE), np.float32) if m.uses_image else None
+        history = None
+        if m.history > 1:
+            history = np.zeros((m.history, m.tick_dim), np.float32)
+            history[:, : m.joint_dim] = resting
         self.reset()
-        self.step(joints, image, np.zeros(self.config.T_control))
+        self.step(joints, image, np.zeros(self.config.T_control), history)
         self.reset()
 
     def reset(self) -> None:
         """Forget the previous sequence (start of a run)."""
         self._previous = torch.zeros(self.config.T_control, self.model.config.command_dim)
 
-    def _h0(self, joints: np.ndarray | None, image: np.ndarray | None) -> torch.Tensor:
+    def _h0(
+        self, joints: np.ndarray | None, image: np.ndarray | None, history: np.ndarray | None = None
+    ) -> torch.Tensor:
         m = self.model.config
-        j = im = None
-        if m.uses_joints:
+        j = im = rows = None
+        if m.history > 1:
+            rows = self._history_rows(history)
+        elif m.uses_joints:
             _require_finite("joints input", joints)
             j = torch.as_tensor(self.checkpoint.normalisation.apply(np.asarray(joints)), dtype=torch.float32)[None]
         if m.uses_image:
             _require_finite("image input", image)
             im = torch.as_tensor(image, dtype=torch.float32)[None]
-        h0 = self.model.init_state(j, im)
+        h0 = self.model.init_state(j, im, rows)
         _require_finite("initial state h(0) of DTXNET", h0)
         return h0
+
+    def _history_rows(self, history: np.ndarray | None) -> torch.Tensor:
+        """(1, K, tick_dim): the K measured rows [s; o; u(tau-1)], s normalised as in training."""
+        m = self.model.config
+        rows = np.array(history, dtype=np.float32)  # a copy: the caller's rows stay measured
+        if rows.shape != (m.history, m.tick_dim):
+            raise ValueError(f"history must be {m.history} rows of {m.tick_dim} values, got shape {rows.shape}")
+        _require_finite("history input", rows)
+        rows[:, : m.joint_dim] = self.checkpoint.normalisation.apply(rows[:, : m.joint_dim])
+        return torch.as_tensor(rows)[None]
 
     def _losses(self, h0: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         o = self.model.rollout(h0.expand(len(u), -1), u).o[..., 0]  # (batch, T)
         return task_loss(target, o, self.config.alpha, dim=1, quiet=self.quiet), o
 
-    def step(self, joints: np.ndarray | None, image: np.ndarray | None, target: np.ndarray) -> ControlStep:
-        """One period: the measured robot state, the target o(1..T_control) -> the command to send."""
+    def step(
+        self,
+        joints: np.ndarray | None,
+        image: np.ndarray | None,
+        target: np.ndarray,
+        history: np.ndarray | None = None,
+    ) -> ControlStep:
+        """One period: the measured robot state (and history), the target o(1..T_control) -> the command to send."""
         c = self.config
         goal = torch.as_tensor(np.asarray(target, dtype=np.float32))
         if goal.shape != (c.T_control,):
             raise ValueError(f"target must have T_control = {c.T_control} values, got shape {tuple(goal.shape)}")
         _require_finite("target", goal)
         with torch.no_grad():
-            h0 = self._h0(joints, image)  # (a)
+            h0 = self._h0(joints, image, history)  # (a)
         shifted = torch.cat([self._previous[1:], self._previous[-1:]])  # (b)
         candidates = torch.cat([shifted[None], self._constants]).requires_grad_(True)
         losses, o = self._losses(h0, candidates, goal)  # (c), (d)

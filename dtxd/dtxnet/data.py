@@ -1,4 +1,10 @@
-"""Training windows from recorded runs (paper Sec. II-C): s_init(t), u(t..t+T-1) -> s, o(t+1..t+T)."""
+"""Training windows from recorded runs (paper Sec. II-C): s_init(t), u(t..t+T-1) -> s, o(t+1..t+T).
+
+With a history of K > 1 ticks (beyond the paper, dtxd.dtxnet.model), s_init(t) also holds the
+rows [s; o; u(tau-1)] of tau = t-K+1..t, so a window needs the K steps before t. A window whose
+history would reach before its run's start, across the train/validation split or across a gap
+in time is dropped, never padded: padding would teach the model a rest the arm never had.
+"""
 
 from __future__ import annotations
 
@@ -50,6 +56,7 @@ class Windows:
     val: np.ndarray  # start steps of validation windows
     horizon: int
     normalisation: Normalisation
+    history: int = 1  # ticks of s, o and u before each start that `batch` gives (1: none)
 
     def to(self, device: str) -> Windows:
         """The same windows with their tensors on `device`."""
@@ -62,7 +69,7 @@ class Windows:
         """Inputs at t and targets over t+1..t+T for each start step t."""
         steps = torch.as_tensor(starts)[:, None] + torch.arange(self.horizon + 1)[None, :]  # (B, T+1)
         steps = steps.to(self.joints.device)
-        return {
+        b = {
             "joints": self.joints[steps[:, 0]],
             "image": self.image[steps[:, 0]],
             "u": self.u[steps[:, :-1]],
@@ -70,6 +77,14 @@ class Windows:
             "target_mask": self.mask[steps[:, 1:]],
             "target_o": self.o[steps[:, 1:]],
         }
+        if self.history > 1:
+            b["history"] = self.history_rows(steps[:, 0])
+        return b
+
+    def history_rows(self, starts: torch.Tensor) -> torch.Tensor:
+        """(B, K, 9): [s(tau) normalised; o(tau); u(tau-1)] for tau = t-K+1..t of each start t."""
+        back = starts[:, None] + torch.arange(1 - self.history, 1, device=starts.device)[None, :]
+        return torch.cat([self.joints[back], self.o[back], self.u[back - 1]], dim=-1)
 
 
 # The arrays training reads; o comes from v and the calibration (a run's own o may be NaN).
@@ -84,29 +99,40 @@ def _clean_starts(time: np.ndarray, horizon: int, tolerance: float = 1.5) -> np.
     return gaps_before[horizon:] - gaps_before[:-horizon] == 0  # (n - horizon,)
 
 
-def split_windows(runs: list[Run], horizon: int, calibration: SoundCalibration, train_fraction: float) -> Windows:
+def lookback(history: int) -> int:
+    """Steps a window reads before its start t: u(t-K) is the command of the oldest row, t-K+1."""
+    return history if history > 1 else 0
+
+
+def split_windows(
+    runs: list[Run], horizon: int, calibration: SoundCalibration, train_fraction: float, history: int = 1
+) -> Windows:
     """Concatenate runs; per run, the first `train_fraction` by time trains, the rest validates.
 
     No window crosses the split, the boundary between two runs, or a gap in time: a step the
-    collection skipped after an overrun would teach the model that two periods are one.
+    collection skipped after an overrun would teach the model that two periods are one. With
+    `history` K > 1 the same holds for the K steps before each window's start.
     """
     joints, masks, flows, u, o, train, val, train_rows = [], [], [], [], [], [], [], []
-    offset = 0
+    offset, back = 0, lookback(history)
     for run in runs:
         check_numbers(run, USED)
         n = run.n_steps
         split = round(n * train_fraction)
-        if split < horizon + 1 or n - split < horizon + 1:
-            raise ValueError(f"{run.path}: {n} steps are too few for windows of {horizon} on both sides of the split")
+        if min(split, n - split) < back + horizon + 1:
+            raise ValueError(
+                f"{run.path}: {n} steps are too few for windows of {horizon} (history {history}) "
+                "on both sides of the split"
+            )
         a = run.arrays
         joints.append(run.joint_state.astype(np.float32))
         masks.append(a["image"])
         flows.append(a["flow"])
         u.append(a["command"].astype(np.float32))
         o.append(calibration.task_state(a["v"]).astype(np.float32))
-        clean = _clean_starts(np.asarray(a["time"]), horizon)
-        train.append(offset + np.flatnonzero(clean[: split - horizon]))
-        val.append(offset + split + np.flatnonzero(clean[split : n - horizon]))
+        clean = _clean_starts(np.asarray(a["time"]), back + horizon)  # clean[t - back]: window of start t
+        train.append(offset + back + np.flatnonzero(clean[: split - horizon - back]))
+        val.append(offset + split + back + np.flatnonzero(clean[split : n - horizon - back]))
         if not (len(train[-1]) and len(val[-1])):
             raise ValueError(
                 f"{run.path}: gaps in time leave no whole window of {horizon} steps on a side of the split"
@@ -127,4 +153,5 @@ def split_windows(runs: list[Run], horizon: int, calibration: SoundCalibration, 
         val=np.concatenate(val),
         horizon=horizon,
         normalisation=norm,
+        history=history,
     )

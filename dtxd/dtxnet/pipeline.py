@@ -69,7 +69,7 @@ def train_types(
     if len(rates) != 1 or None in rates:
         raise ValueError(f"the runs must share one recorded control_rate, got {sorted(map(str, rates))}")
     rate = rates.pop()
-    windows = split_windows(runs, cfg.T_train, calibration, cfg.train_fraction)
+    windows = split_windows(runs, cfg.T_train, calibration, cfg.train_fraction, cfg.history)
     print(
         f"{len(runs)} run(s), {len(windows.train)} training and {len(windows.val)} validation windows of "
         f"{cfg.T_train} steps; {int((windows.o > 0).sum())} steps with sound",
@@ -80,7 +80,8 @@ def train_types(
     summary, histories = {}, {}
     for kind in types:
         with progress.bars(), progress.bar(cfg.epochs, f"train {kind}", "epoch") as bar:
-            result = train(DTXNetConfig(type=kind), windows, cfg, _progress(bar, kind, cfg.epochs))
+            model = DTXNetConfig(type=kind, history=cfg.history)
+            result = train(model, windows, cfg, _progress(bar, kind, cfg.epochs))
         path = out / f"dtxnet-{kind}.pt"
         digest = checkpoint.save(
             path, result, cfg, windows.normalisation, calibration, image_config, meta, control_rate=rate

@@ -13,6 +13,7 @@ import torch
 
 from dtxd.dtxnet.data import Windows
 from dtxd.dtxnet.model import DTXNet
+from dtxd.dtxnet.train import predict
 
 PAPER_ORDER = "1- > 2- > 3-, 1+ > 2+ > 3+, 1- > 1+, 2- > 2+, 3- > 3+ (3+ best)"
 RELATIONS = (("1-", "2-"), ("2-", "3-"), ("1+", "2+"), ("2+", "3+"), ("1-", "1+"), ("2-", "2+"), ("3-", "3+"))
@@ -68,7 +69,7 @@ def inference_figure(model: DTXNet, windows: Windows, path: Path, steps: int = 1
         windows.horizon = horizon
     model.eval()
     with torch.no_grad():
-        pred = model(b["joints"], b["image"], b["u"])
+        pred = predict(model, b)
     norm = windows.normalisation
     actual_j = norm.invert(b["target_joints"][0].numpy())
     pred_j = norm.invert(pred.joints[0].numpy()) if pred.joints is not None else None

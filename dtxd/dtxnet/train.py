@@ -47,6 +47,11 @@ def compute_losses(pred: Prediction, b: dict[str, torch.Tensor], cfg: TrainConfi
     return L, parts
 
 
+def predict(model: DTXNet, b: dict[str, torch.Tensor]) -> Prediction:
+    """The model's forward on a batch of windows, with their history rows where it has one."""
+    return model(b["joints"], b["image"], b["u"], b.get("history"))
+
+
 @dataclass
 class EpochRecord:
     """Mean losses of one epoch on the training and the validation windows."""
@@ -79,7 +84,7 @@ def evaluate(model: DTXNet, windows: Windows, starts: np.ndarray, cfg: TrainConf
         for i in range(0, len(starts), 256):
             chunk = starts[i : i + 256]
             b = windows.batch(chunk)
-            _, parts = compute_losses(model(b["joints"], b["image"], b["u"]), b, cfg)
+            _, parts = compute_losses(predict(model, b), b, cfg)
             for k in ("L", "L_o", "L_j", "L_i"):
                 setattr(total, k, getattr(total, k) + getattr(parts, k) * len(chunk))
             n += len(chunk)
@@ -98,6 +103,8 @@ def train(
     rng = np.random.default_rng(cfg.seed)
     if cfg.device != "cpu" and not torch.cuda.is_available():
         raise ValueError(f"--device {cfg.device}: no CUDA device is available here")
+    if model_config.history != windows.history:
+        raise ValueError(f"a model of history {model_config.history} needs windows of it, got {windows.history}")
     windows = windows.to(cfg.device)
     model = DTXNet(model_config).to(cfg.device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -114,7 +121,7 @@ def train(
             if len(chunk) < 2:  # BatchNorm needs two samples
                 continue
             b = windows.batch(chunk)
-            loss, parts = compute_losses(model(b["joints"], b["image"], b["u"]), b, cfg)
+            loss, parts = compute_losses(predict(model, b), b, cfg)
             opt.zero_grad()
             loss.backward()
             opt.step()

@@ -93,14 +93,16 @@ def _policy(cfg: Config, name: str, seed: int, checkpoint, robot: WorldRobot, tr
     return Policy(_baseline(name, cfg, seed), trained)
 
 
-def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun=None):
+def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun=None, vary=False):
     """The tick records of one run on the world in lockstep; camera frames into `frames` for the strips.
 
-    With `rerun` (a path) the run is also written there as an .rrd recording.
+    With `rerun` (a path) the run is also written there as an .rrd recording. With `vary` the
+    world is the seed's varied twin (`sim.vary`), else the nominal one.
     """
+    from sim.vary import twin
     from sim.world import World
 
-    world = World(seed=seed)
+    world = World(twin(seed, vary), seed=seed)
     checkpoint = Checkpoint(_model(models, name, cfg)) if _is_dtxnet(name) else None
     trained = trained_settings(cfg, checkpoint)  # a DTXNET runs with what it was trained with, as in the daemon
     trained = dataclasses.replace(trained, calibration=trained.calibration or calibration)
@@ -198,16 +200,21 @@ def calibration_for(cfg: Config, models: Path, name: str) -> SoundCalibration:
     return cfg.sound.calibration() or Checkpoint(_model(models, name, cfg)).calibration
 
 
-def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, rerun=None, film: bool = False) -> dict:
+def run_one(
+    cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, rerun=None, vary=False, film=False
+) -> dict:
     """One controller under one target generation and seed: its scores, per-tick series and, if `film`, frames.
 
-    With `rerun` (a path) the run is also written there as an .rrd recording.
+    With `rerun` (a path) the run is also written there as an .rrd recording; with `vary` it runs
+    on the seed's varied twin (lockstep only), whose drawn parameters its record keeps.
     """
+    from sim.vary import drawn, twin
+
     frames: list | None = [] if film else None
     cfg = _setup(cfg, name)
     if lockstep:
         calibration = calibration_for(cfg, models, name)
-        records = run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun)
+        records = run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun, vary)
     else:
         records = run_realtime(cfg, name, targets, seconds, seed, models, frames, rerun)
     running = [r for r in records if r.mode == "run"]
@@ -225,6 +232,7 @@ def run_one(cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, r
         "model_sha256": file_hash(model) if model else None,
         "planner": dataclasses.asdict(cfg.planner) if model else None,
         "trained_on_steps": sum(d["steps"] for d in Checkpoint(model).data["datasets"]) if model else None,
+        "world": drawn(twin(seed, vary)) if vary else None,  # the varied twin's parameters; None: the nominal twin
         "ticks": len(running),
         "overruns": records[-1].overruns if records else 0,
         "latency_ms_p50": float(np.median(compute)),
@@ -319,18 +327,21 @@ def evaluate(
     lockstep: bool = False,
     jobs: int = 1,
     rerun: str | None = None,
+    vary: bool = False,
 ) -> list[dict]:
     """Every controller under every target generation and seed; writes the table, JSON and plots.
 
     `jobs` > 1 runs that many lockstep runs side by side, in processes of their own: a lockstep
     run does not depend on the machine's load, so its numbers are the same either way. With
     `rerun` each run is also recorded as an .rrd: into that folder ('': out/rerun/), or into
-    that file when there is one run.
+    that file when there is one run. With `vary` each seed runs on its varied twin (`sim.vary`).
     """
     if not 0 < minutes < math.inf:  # also refuses nan: -1 or 0 minutes would make no run to score
         raise ValueError(f"--minutes must be a positive number of minutes, got {minutes}")
     if jobs < 1 or (jobs > 1 and not lockstep):
         raise ValueError(f"--jobs must be 1 in real time (runs would load each other) and >= 1, got {jobs}")
+    if vary and not lockstep:
+        raise ValueError("--vary varies the lockstep twin: run it with --lockstep (the daemon's twins are nominal)")
     out.mkdir(parents=True, exist_ok=True)
     oracle = oracle or OracleConfig(seed=seeds[0])
     if "oracle" in controllers:
@@ -341,7 +352,7 @@ def evaluate(
     runs = [(c, g, s) for g in targets for c in controllers for s in seeds]
     rrds = _rerun_paths(rerun, out, runs)
     todo = [
-        (cfg, c, g, minutes * 60.0, s, models, dataclasses.replace(oracle, seed=s), lockstep, rrd)
+        (cfg, c, g, minutes * 60.0, s, models, dataclasses.replace(oracle, seed=s), lockstep, rrd, vary)
         for (c, g, s), rrd in zip(runs, rrds, strict=True)
     ]
     films = [(c, g) in STRIP_FOR and s == seeds[0] for c, g, s in runs]  # the strips show the first seed only
@@ -356,6 +367,7 @@ def evaluate(
         "seeds": seeds,
         "minutes": minutes,
         "clock": "lockstep" if lockstep else "real time",
+        "vary": vary,  # each run's drawn twin is in its "world"
         "wall_s": time.monotonic() - started,
         "jobs": jobs,
         "wall_s_by_controller": {c: sum(r["wall_s"] for r in results if r["controller"] == c) for c in controllers},

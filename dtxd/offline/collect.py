@@ -74,14 +74,18 @@ def collect(
     lockstep: bool = False,
     rerun: Path | None = None,
     control: ControlRun | None = None,
+    vary: bool = False,
 ) -> Path:
     """Record `steps` of random torque (or of `control`) into a new dataset at `out`; returns its path.
 
     With `rerun`, the run is also written there as an .rrd recording (the panels of `dtxd view`).
+    With `vary` the lockstep world is the seed's varied twin (`sim.vary`).
     """
     steps = steps or cfg.collect.steps
     if lockstep and not sim:
         raise ValueError("--lockstep runs the twin's world directly: it needs --sim")
+    if vary and not lockstep:
+        raise ValueError("--vary varies the lockstep twin: it needs --sim --lockstep")
     if control is not None and control.oracle:
         if not lockstep:
             raise ValueError("--controller oracle plans on the twin's world itself: it needs --sim --lockstep")
@@ -89,13 +93,14 @@ def collect(
             raise ValueError("--controller oracle scores its rollouts with [sound] v_thre, v_ref: run dtxd calibrate")
     plan = _plan(cfg, control)
     cfg, c = plan.cfg, plan.cfg.collect
-    with StopSignals() as stop, _rig(cfg, sim, lockstep) as rig:
+    with StopSignals() as stop, _rig(cfg, sim, lockstep, vary) as rig:
         robot, policy = rig.robot, plan.policy(rig.robot)
         controller = policy.controller
         attrs = {
             "seed": c.seed,
             "sim": sim,
             "lockstep": lockstep,
+            "world": rig.world,
             "control_rate": c.rate,
             "config": json_safe(dataclasses.asdict(cfg)),
             "calibration": cfg.sound.calibration().as_dict() if cfg.sound.calibration() else None,
@@ -186,20 +191,22 @@ class Rig:
     background: np.ndarray
     clock: WallClock | LockstepClock
     restarts: Callable[[], int]
+    world: dict[str, float] | None = None  # the varied twin's drawn parameters; None: nominal or hardware
 
 
 @contextlib.contextmanager
-def _rig(cfg: Config, sim: bool, lockstep: bool) -> Iterator[Rig]:
-    """The drivers in real time (hardware or twins, supervised) or the world in lockstep."""
+def _rig(cfg: Config, sim: bool, lockstep: bool, vary: bool = False) -> Iterator[Rig]:
+    """The drivers in real time (hardware or twins, supervised) or the world in lockstep (varied with `vary`)."""
     trained = trained_settings(cfg, None)
     if lockstep:
+        from sim.vary import drawn, twin
         from sim.world import World
 
-        world = World(seed=cfg.collect.seed)
+        world = World(twin(cfg.collect.seed, vary), seed=cfg.collect.seed)
         try:
             # With camera workers, _camera renders the frames beside the loop instead of in it.
             robot = world_robot(cfg, world, trained, render=cfg.collect.camera_workers == 0)
-            yield Rig(robot, robot.background, LockstepClock(), lambda: 0)
+            yield Rig(robot, robot.background, LockstepClock(), lambda: 0, drawn(world.params) if vary else None)
         finally:
             world.close()
         return

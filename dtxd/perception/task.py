@@ -39,10 +39,27 @@ class SoundCalibration:
         return {"v_thre": self.v_thre, "v_ref": self.v_ref}
 
 
-def onsets(o: ArrayLike, before: float = 0.0) -> np.ndarray:
-    """Ticks where o rises from 0 (a hit's first loud window); `before` is o of the tick before o[0]."""
-    loud = np.asarray(o) > 0
-    return np.flatnonzero(loud & ~np.concatenate([[before > 0], loud[:-1]]))
+# A new strike on a drum that still rings: a ringing drum's o only falls from tick to tick
+# (hardware.md "Sound"), so o climbing to RISE_RATIO times the tick before, and by RISE_MIN
+# (the smallest o a hit from silence reads, well above the noise), is a new strike.
+RISE_RATIO = 1.2
+RISE_MIN = 0.05
+
+
+def onsets(o: ArrayLike, before: float = 0.0, before_onset: bool = False) -> np.ndarray:
+    """Ticks where a hit begins: o rises from 0, or rises clearly (RISE_RATIO, RISE_MIN) on a ringing drum.
+
+    A rise on the tick right after an onset is that strike's fuller window (one that lands late
+    in a window reads fully in the next, see `hit_volume`), not a new hit. `before` is o of the
+    tick before o[0] and `before_onset` whether that tick was an onset, to continue a stream.
+    """
+    o = np.asarray(o, dtype=float)
+    prev = np.concatenate([[before], o[:-1]])
+    hit = (o > 0) & ~(prev > 0)
+    rise = (prev > 0) & (o >= RISE_RATIO * prev) & (o - prev >= RISE_MIN)
+    for k in np.flatnonzero(rise):  # in order: whether the tick before was an onset is decided first
+        hit[k] = not (hit[k - 1] if k else before_onset)
+    return np.flatnonzero(hit)
 
 
 def hit_volume(o: np.ndarray, onset: int) -> float:
@@ -75,7 +92,7 @@ def calibrate(v: np.ndarray, noise_margin: float = 12.0) -> SoundCalibration:
     v = np.asarray(v, dtype=float)
     v_thre = noise_margin * float(np.median(v))
     loud = v >= v_thre
-    hits = onsets(loud)
+    hits = onsets(loud)  # on the 0/1 loudness: rises through v_thre only
     if len(hits) < 3 or loud.mean() > 0.5:
         raise ValueError(
             f"{len(hits)} hits above v_thre = {v_thre:.4g} in {len(v)} steps: too few hits (or too "
