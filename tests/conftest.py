@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import os
+
+# Before torch loads, here and in every process a test starts: two xdist workers share the two
+# cores, and torch's OpenMP threads that spin while they wait would take the other's core.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -87,10 +93,34 @@ class _Collection:
 _collection: _Collection | None = None
 
 
-def _shared_folder(config: pytest.Config) -> Path:
-    """The killed collection's folder: under the run's temporary root, the same for every xdist worker."""
+def _shared_root(config: pytest.Config) -> Path:
+    """The run's temporary root, the same for every xdist worker."""
     root = config._tmp_path_factory.getbasetemp()
-    return (root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root) / "killed-collection"
+    return root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
+
+
+def _shared_folder(config: pytest.Config) -> Path:
+    """The killed collection's folder."""
+    return _shared_root(config) / "killed-collection"
+
+
+def _built_once(config: pytest.Config, name: str, build: Callable[[Path], Path]) -> Path:
+    """What `build(folder)` makes, once a run: the first xdist worker to ask builds it, the others wait for it."""
+    folder = _shared_root(config) / name
+    done, failed = folder / "done", folder / "failed"
+    try:
+        folder.mkdir()
+    except FileExistsError:
+        assert wait_for(lambda: done.exists() or failed.exists(), 900), f"{name} was not built in 15 min"
+        assert not failed.exists(), f"{name}: the worker that built it failed: {failed.read_text()}"
+        return Path(done.read_text())
+    try:
+        path = build(folder)
+    except BaseException as exc:
+        failed.write_text(repr(exc))
+        raise
+    done.write_text(str(path))
+    return path
 
 
 def _needs_collection(item: pytest.Item) -> bool:
@@ -144,20 +174,26 @@ def killed_run(pytestconfig: pytest.Config) -> tuple[Path, int]:
 
 
 @pytest.fixture(scope="session")
-def lockstep_run(tmp_path_factory) -> Path:
-    """60 s of the paper's babbling, collected on the lockstep world (seconds, not a minute)."""
-    return collect(Config(), tmp_path_factory.mktemp("lockstep") / "babble.zarr", sim=True, steps=900, lockstep=True)
+def lockstep_run(pytestconfig: pytest.Config) -> Path:
+    """60 s of the paper's babbling, collected on the lockstep world (seconds, not a minute); read only."""
+
+    def build(folder: Path) -> Path:
+        return collect(Config(), folder / "babble.zarr", sim=True, steps=900, lockstep=True)
+
+    return _built_once(pytestconfig, "lockstep-run", build)
 
 
 @pytest.fixture(scope="session")
-def small_model(lockstep_run, tmp_path_factory) -> Path:
+def small_model(lockstep_run: Path, pytestconfig: pytest.Config) -> Path:
     """A 3+ DTXNET trained for a few epochs on the session's lockstep run."""
-    run = open_run(lockstep_run)
-    cal = calibrate(run.arrays["v"])
-    cfg = TrainConfig(epochs=3, train_fraction=0.6)
-    windows = split_windows([run], cfg.T_train, cal, cfg.train_fraction)
-    path = tmp_path_factory.mktemp("model") / "dtxnet-3+.pt"
-    checkpoint.save(
-        path, train(DTXNetConfig(type="3+"), windows, cfg), cfg, windows.normalisation, cal, ImageConfig(), []
-    )
-    return path
+
+    def build(folder: Path) -> Path:
+        run = open_run(lockstep_run)
+        cal = calibrate(run.arrays["v"])
+        cfg = TrainConfig(epochs=3, train_fraction=0.6, threads=1)  # the other xdist worker has the other core
+        windows = split_windows([run], cfg.T_train, cal, cfg.train_fraction)
+        model = train(DTXNetConfig(type="3+"), windows, cfg)
+        checkpoint.save(folder / "dtxnet-3+.pt", model, cfg, windows.normalisation, cal, ImageConfig(), [])
+        return folder / "dtxnet-3+.pt"
+
+    return _built_once(pytestconfig, "small-model", build)

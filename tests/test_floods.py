@@ -105,7 +105,11 @@ def test_past_its_bound_a_command_is_dropped_counted_and_a_get_told_but_the_esto
         assert wait_routed(s, "dtxd/slow/cmd/target")
         for _ in range(50):
             s.put("dtxd/slow/cmd/target", b'{"v": 1, "volume": 1, "in": 1}', congestion_control=BLOCK)
-        assert wait_for(lambda: bridge.dropped >= 50 - 1 - 8, 5), bridge.dropped  # 1 at once, 8 waiting
+        assert wait_for(lambda: bridge.accepted == 1 and bridge.dropped >= 50 - 1 - 8, 5), bridge.dropped
+        # 1 handled at once, 8 waiting; if the loop took that one only after the lane had filled,
+        # its place is free again: one more put takes it, or is dropped.
+        s.put("dtxd/slow/cmd/target", b'{"v": 1, "volume": 1, "in": 1}', congestion_control=BLOCK)
+        assert wait_for(lambda: bridge.intake.waiting == 8 and bridge.dropped + 8 == 50, 5), bridge.dropped
         # Generous timeouts: on a loaded machine a reply can take seconds, and Zenoh's own timeout
         # error is no "busy".
         (reply,) = s.get("dtxd/slow/cmd/target", payload=b'{"v": 1, "volume": 1, "in": 1}', timeout=15.0)

@@ -183,9 +183,11 @@ def test_setup_of_a_port_with_no_servo_names_the_port_and_dtxd_scan(tmp_path: Pa
     with DxlBusTwin((1, 2)) as bus:
         bus.faults.removed = {1, 2}  # powered off: nothing answers at any rate
         cfg = _config(tmp_path, bus.port)
-        assert main(["servo", "setup", "--config", str(cfg)]) != 0
+        rates = ["--scan-baud", "57600", "--scan-baud", "1000000"]  # the slow 9600 scan says nothing more here
+        assert main(["servo", "setup", "--config", str(cfg), *rates]) != 0
         line = _error_line(capsys)
         assert "no servo answered" in line and bus.port in line and "`dtxd scan`" in line, line
+        assert "at 57600, 1000000 bit/s" in line, line
 
 
 def test_setup_of_a_port_that_does_not_exist_names_it_and_dtxd_scan(tmp_path: Path, capsys) -> None:
