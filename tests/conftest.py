@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-# Before torch loads, here and in every process a test starts: two xdist workers share the two
+# Before torch loads, here and in every process a test starts: xdist workers share the two
 # cores, and torch's OpenMP threads that spin while they wait would take the other's core.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -190,7 +190,7 @@ def small_model(lockstep_run: Path, pytestconfig: pytest.Config) -> Path:
     def build(folder: Path) -> Path:
         run = open_run(lockstep_run)
         cal = calibrate(run.arrays["v"])
-        cfg = TrainConfig(epochs=3, train_fraction=0.6, threads=1)  # the other xdist worker has the other core
+        cfg = TrainConfig(epochs=3, train_fraction=0.6, threads=1)  # the other xdist workers share the cores
         windows = split_windows([run], cfg.T_train, cal, cfg.train_fraction)
         model = train(DTXNetConfig(type="3+"), windows, cfg)
         checkpoint.save(folder / "dtxnet-3+.pt", model, cfg, windows.normalisation, cal, ImageConfig(), [])
