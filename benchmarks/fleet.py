@@ -193,7 +193,8 @@ def play(fleet: Fleet, folder: Path, bars: int) -> Play:
     start = float(re.search(r"start at (\d+\.\d+)", done.stdout)[1])
     synced = {m[1]: float(m[2]) for m in re.finditer(r"(arm\d): clock ([-+]\d+\.\d+) s", done.stdout)}
     reach = start + 2 * bars + 1.0
-    wait_for(lambda: all(seen.ticks[r] and seen.ticks[r][-1][1] > reach for r in OFFSETS), 10)
+    if not wait_for(lambda: all(seen.ticks[r] and seen.ticks[r][-1][1] > reach for r in OFFSETS), 10):
+        raise RuntimeError(f"the daemons' ticks stopped before the last note's reach: {done.stdout}")
     return Play(parts, start, synced, done.stdout, seen, bars)
 
 
