@@ -68,7 +68,9 @@ def test_a_slow_viewer_never_holds_up_the_control_loop() -> None:
             feed(rec, obs)
             took.append(time.perf_counter() - started)
             time.sleep(1 / 30)  # the ticks' pace, 30 Hz
-        assert max(took) < 0.005  # the listener only fills a slot
+        # The listener only fills a slot; never does it wait on the link (a preempted call on a busy
+        # machine may take a few ms, one that waited would take the link's 200 ms).
+        assert np.median(took) < 0.005 and max(took) < 0.2 / 10, took
         assert feed.dropped > 10  # the frames the slow link could not take were dropped, newest kept
     assert 1 <= len(bridge.on(CAMERA)) <= 8
 
