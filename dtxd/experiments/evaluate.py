@@ -141,6 +141,9 @@ def run_realtime(cfg, name, targets, seconds, seed, models, frames, rerun=None):
     if controller is not None and cfg.sound.calibration() is None:  # the baselines take the 3+'s calibration
         cal = Checkpoint(_model(models, "3+", cfg)).calibration
         cfg = dataclasses.replace(cfg, sound=dataclasses.replace(cfg.sound, v_thre=cal.v_thre, v_ref=cal.v_ref))
+    # An ephemeral loopback port: an eval never collides with a running dtxd, nor two evals.
+    own = dataclasses.replace(cfg.zenoh, mode="peer", listen=("tcp/127.0.0.1:0",), connect=())
+    cfg = dataclasses.replace(cfg, zenoh=own)
     daemon = Daemon(cfg, sim=True, seed=seed, controller=controller)
     records: list[TickRecord] = []
 
