@@ -34,6 +34,8 @@ def running_in_thread(daemon: Daemon, start_timeout: float = 120.0) -> Iterator[
         time.sleep(0.05)
     try:
         if daemon.mode in ("starting", "stopped"):
+            if daemon.mode == "stopped":
+                thread.join(timeout=10)  # it stops before its thread has the exception that stopped it
             raise RuntimeError(f"the daemon did not start: {errors[0] if errors else daemon.mode}")
         yield daemon
     finally:
