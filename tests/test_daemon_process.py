@@ -103,12 +103,12 @@ def test_ctrl_c_on_dtxd_sim_stops_it_cleanly_with_the_torque_off(small_model: Pa
 
 
 def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_model: Path, tmp_path: Path) -> None:
-    # A real optimisation made slow by its settings: 1000 candidates (the most allowed) over 60 steps, every tick
+    # A real optimisation made slow by its settings: 300 candidates a round over 60 steps, every tick
     # (the paper's planner: the ready posture would not plan without a target).
     cfg = tmp_path / "slow.toml"
     port = PORT_1
     cfg.write_text(
-        f'[daemon]\nmodel = "{small_model}"\npattern = "off"\n[control]\nT_control = 60\nN1 = 1000\nN2 = 1000\n'
+        f'[daemon]\nmodel = "{small_model}"\npattern = "off"\n[control]\nT_control = 60\nN1 = 300\nN2 = 300\n'
         '[planner]\npreset = "paper"\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
     )
@@ -140,7 +140,10 @@ def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_mo
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
     assert len(seen) >= 4
-    assert seen[-1][1]["overruns"] > 10  # each slow tick is counted, with the periods it skipped
+    for (_, a), (_, b) in itertools.pairwise(seen):
+        # Each slow tick is counted with the periods it skipped: the tick's time moved on by them all.
+        skipped, periods = b["overruns"] - a["overruns"], (b["time"] - a["time"]) * 15
+        assert skipped >= 1 and abs(skipped + 1 - periods) <= 1.0, (a, b)
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(seen)]
     assert min(gaps) > 0.8 / 15  # it skips ahead and never bursts to catch up
     assert all(m["slack_ms"] < 0 for _, m in seen[1:])

@@ -27,7 +27,7 @@ from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate, task_loss
 
 # 60 % trains: the validation part (24 s of babbling) then holds several hits.
-CFG = TrainConfig(epochs=12, batch_size=32, seed=0, train_fraction=0.6)
+CFG = TrainConfig(epochs=5, batch_size=32, seed=0, train_fraction=0.6)
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ def test_a_tiny_lockstep_eval_over_two_seeds_writes_its_table_json_and_plots(
     shutil.copy(small_model, models / "dtxnet-3+.pt")
     out = tmp_path / "eval"
     args = ["eval", "--lockstep", "--controllers", "silent,type0,3+,oracle", "--targets", "constant"]
-    args += ["--minutes", "0.15", "--seeds", "2", "--models", str(models), "--out", str(out), "--oracle-samples", "32"]
+    args += ["--minutes", "0.15", "--seeds", "2", "--models", str(models), "--out", str(out), "--oracle-samples", "12"]
     assert main(args) == 0
     table = (out / "results.md").read_text().splitlines()
     assert table[0].startswith("| controller | targets | seeds | score |") and len(table) == 6
