@@ -13,19 +13,28 @@ import pytest
 COLLECT = ["collect", "--sim", "--lockstep", "--steps", "3"]
 
 
-def _journal_run(args: list[str], tmp_path: Path) -> list[str]:
-    """Run dtxd with stderr on a pipe that JOURNAL_STREAM names, as systemd connects a unit to the journal."""
-    read, write = os.pipe()
-    st = os.fstat(write)
-    env = {**os.environ, "JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}
+def _journal_start(args: list[str], tmp_path: Path) -> tuple[subprocess.Popen, Path]:
+    """Start dtxd with stderr on a file that JOURNAL_STREAM names, as systemd connects a unit to the journal."""
     tmp_path.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "dtxd.cli", *args, "--out", str(tmp_path / "run.zarr")]
-    proc = subprocess.Popen(cmd, stderr=write, stdout=subprocess.DEVNULL, env=env, cwd=tmp_path)
-    os.close(write)
-    with os.fdopen(read) as err:
-        lines = err.read().splitlines()
-    assert proc.wait(timeout=120) == 0, lines[-20:]
+    log = tmp_path / "stderr"
+    with log.open("w") as err:
+        st = os.fstat(err.fileno())
+        env = {**os.environ, "JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}
+        cmd = [sys.executable, "-m", "dtxd.cli", *args, "--out", str(tmp_path / "run.zarr")]
+        return subprocess.Popen(cmd, stderr=err, stdout=subprocess.DEVNULL, env=env, cwd=tmp_path), log
+
+
+def _journal_lines(started: tuple[subprocess.Popen, Path]) -> list[str]:
+    """The lines a run that `_journal_start` started wrote, once it has ended."""
+    proc, log = started
+    proc.wait(timeout=120)
+    lines = log.read_text().splitlines()
+    assert proc.returncode == 0, lines[-20:]
     return lines
+
+
+def _journal_run(args: list[str], tmp_path: Path) -> list[str]:
+    return _journal_lines(_journal_start(args, tmp_path))
 
 
 def test_under_the_journal_every_line_starts_with_its_priority_and_has_no_time_of_its_own(tmp_path: Path) -> None:
@@ -38,13 +47,16 @@ def test_under_the_journal_every_line_starts_with_its_priority_and_has_no_time_o
 
 @pytest.mark.slow
 def test_the_level_comes_from_the_option_then_the_config(tmp_path: Path) -> None:
-    quiet = _journal_run(["--log-level", "warning", *COLLECT], tmp_path / "a")
-    assert not any(line.startswith(("<6>", "<7>")) for line in quiet)
     cfg = tmp_path / "dtxd.toml"
     cfg.write_text('[daemon]\nlog_level = "warning"\n')
-    from_file = _journal_run(["--config", str(cfg), *COLLECT], tmp_path / "b")
+    runs = {  # side by side: each is seconds of imports
+        "option": _journal_start(["--log-level", "warning", *COLLECT], tmp_path / "a"),
+        "file": _journal_start(["--config", str(cfg), *COLLECT], tmp_path / "b"),
+        "both": _journal_start(["--config", str(cfg), "--log-level", "info", *COLLECT], tmp_path / "c"),
+    }
+    quiet, from_file, loud = (_journal_lines(runs[k]) for k in ("option", "file", "both"))
+    assert not any(line.startswith(("<6>", "<7>")) for line in quiet)
     assert not any(line.startswith("<6>") for line in from_file)
-    loud = _journal_run(["--config", str(cfg), "--log-level", "info", *COLLECT], tmp_path / "c")
     assert any(line.startswith("<6>") for line in loud)
 
 

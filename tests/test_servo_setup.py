@@ -141,7 +141,8 @@ def test_setup_gives_factory_servos_the_arms_settings_and_a_second_run_changes_n
     finally:
         driver.close()
 
-    assert main(["servo", "setup", "--config", str(cfg)]) == 0
+    # Again, at the rate it set (a scan of every rate is the first run's; none answers at 57600 now).
+    assert main(["servo", "setup", "--config", str(cfg), "--scan-baud", "1000000"]) == 0
     assert capsys.readouterr().out.splitlines() == [
         "servo 1 at 1000000 bit/s: nothing to change (operating mode current, return delay 0 us, drive mode normal,"
         " no hardware error)",
