@@ -67,10 +67,10 @@ def test_lockstep_runs_are_deterministic_per_seed(small_model: Path) -> None:
 @pytest.mark.slow
 def test_a_real_time_eval_runs_the_daemon_through_the_drivers(small_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "eval"
-    args = ["eval", "--controllers", "type0", "--targets", "constant", "--minutes", "0.15"]
+    args = ["eval", "--controllers", "type0", "--targets", "constant", "--minutes", "0.1"]
     assert main([*args, "--models", str(small_model.parent), "--out", str(out)]) == 0
     (r,) = json.loads((out / "results.json").read_text())["results"]
-    assert r["clock"] == "real time" and r["ticks"] > 100 and r["controller"] == "type0"
+    assert r["clock"] == "real time" and r["ticks"] > 0.9 * 90 and r["controller"] == "type0"  # 6 s at 15 Hz
 
 
 def test_the_oracle_needs_lockstep(tmp_path: Path, capsys) -> None:

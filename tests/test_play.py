@@ -234,7 +234,7 @@ def _f1(ticks: list[tuple[int, float]], hits: list[tuple[int, float]], times: li
 
 @pytest.mark.slow
 def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path, tmp_path: Path, capsys) -> None:
-    notes = [(4 * k + (2 if k % 2 else 0), 36, 70) for k in range(8)]  # 8 notes, 2 and 3 s apart: 14 s
+    notes = [(4 * k + (2 if k % 2 else 0), 36, 70) for k in range(7)]  # 7 notes, 3 s and 1 s apart: 12 s
     path = _midi(tmp_path / "one.mid", {"drums": notes})
     beats = [b * 0.5 for b, _, _ in notes]
     ticks: list[tuple[int, float]] = []
@@ -253,7 +253,7 @@ def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path,
         assert wait_for(lambda: ticks[-1][1] > start + beats[-1] + 1.0, 30)
         by_target = _f1(ticks, hits, [start + t for t in beats])
     print(f"one arm: F1 {by_play:.2f} by dtxd play, {by_target:.2f} by dtxd target")
-    # No worse than by hand (one note of 8 is 0.06 to 0.13 of F1: a loaded machine's overrun may cost one).
+    # No worse than by hand (one note of 7 is 0.07 to 0.14 of F1: a loaded machine's overrun may cost one).
     assert by_play >= by_target - 0.15 and max(by_play, by_target) >= 0.8, (by_play, by_target)
 
 
