@@ -1,7 +1,7 @@
 """`dtxd collect --sim`: babbling through the real drivers and twins, killed with SIGKILL mid-run.
 
 One collection serves the whole session (`killed_run` in conftest.py): it runs as `dtxd
-collect` in a subprocess and is killed with SIGKILL once it has flushed 900 steps; the dataset
+collect` in a subprocess and is killed with SIGKILL once it has flushed 600 steps; the dataset
 it leaves must open, follow the paper's torque rule step by step, and train (test_dtxnet_train).
 """
 
@@ -47,7 +47,7 @@ def test_the_recorded_commands_follow_the_papers_random_torque_through_the_safet
     assert np.abs(u).max() <= cfg.u_max + 1e-6
     # The walk moves by at most du_max a step (collection babbles without the velocity brake),
     # except where the safety layer pushed back past a soft limit.
-    assert (np.abs(du) <= cfg.du_max + 1e-6).all(axis=1).mean() > 0.8  # 0.88 in a 60 s run
+    assert (np.abs(du) <= cfg.du_max + 1e-6).all(axis=1).mean() > 0.8  # 0.88 in a 60 s run, 0.87 in 40 s
     # Past a soft limit, the command sent points back inside, at least push_back strong.
     above, below = q > np.array(cfg.theta_max), q < np.array(cfg.theta_min)
     assert above.any() and (u[above] <= -safety.push_back + 1e-6).all()

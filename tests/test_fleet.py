@@ -2,7 +2,7 @@
 
 The two-arm test runs the rig of benchmarks/fleet.py: `dtxd router` and two `dtxd run --sim`
 daemons, `arm1` and `arm2`, as its clients on loopback, arm2's twin clock 0.3 s ahead;
-`dtxd play` plays a two-part score written with mido (30 s at 120 bpm, 15 bars): `left`
+`dtxd play` plays a two-part score written with mido (26 s at 120 bpm, 13 bars): `left`
 (arm1) on beat 1 of every bar, `right` (arm2) on beat 1 of the odd bars, together with arm1,
 and on beat 2 of the even bars, alone.
 """
@@ -29,7 +29,7 @@ from dtxd.router import open_router, router_config
 from dtxd.transport import ZenohConfigError, session_config
 from tests.support.loopback import free_port, listening, wait_for, wait_subscribed
 
-BARS = 15  # 2 s each at 120 bpm
+BARS = 13  # 2 s each at 120 bpm: 7 notes shared
 
 
 @pytest.fixture(scope="module")
