@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,7 @@ import pytest
 
 from dtxd.cli import main
 from dtxd.config import Config, DaemonConfig, ZenohConfig
+from dtxd.control.task import SLEW
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.dtxnet.checkpoint import Checkpoint
@@ -19,6 +21,7 @@ from dtxd.perception.image import ImageConfig, silhouette
 from tests.support.checkpoints import SHIPPED, variant
 from tests.support.loopback import free_port, wait_for
 
+SETTLED = math.ceil(0.5 / SLEW) + 1  # ticks until the first (at most half a period off the grid) lies on it
 PORT = free_port()  # one style of port picking: the OS's free loopback port
 PORT_1 = free_port()
 PORT_2 = free_port()
@@ -63,10 +66,14 @@ def test_the_running_daemon_perceives_and_ticks_as_its_checkpoint_says(
         zenoh=ZenohConfig(listen=(f"tcp/127.0.0.1:{PORT_2}",)),
     )
     seen, records = [], []
+
+    def images() -> int:
+        return sum(o is not None and o.image is not None for o in seen)
+
     with running_in_thread(Daemon(cfg, sim=True, seed=1, override_checkpoint=override)) as daemon:
         daemon.task.listeners.append(lambda rec, obs: seen.append(obs))
         daemon.tick_listeners.append(records.append)
-        assert wait_for(lambda: sum(o is not None and o.image is not None for o in seen) >= 10, 30)  # 1 s at 10 Hz
+        assert wait_for(lambda: images() >= 10 and len(records) >= SETTLED + 10, 30)  # a second at 10 Hz, settled
         background, status = daemon.devices.background, daemon.status()
     frames = [obs for obs in seen if obs is not None and obs.image is not None]
     assert len(frames) >= 10
@@ -75,5 +82,6 @@ def test_the_running_daemon_perceives_and_ticks_as_its_checkpoint_says(
         assert np.array_equal(obs.mask, silhouette(obs.image, background, ImageConfig(threshold=used)))
     assert any((obs.mask != silhouette(obs.image, background, ImageConfig(threshold=other))).any() for obs in frames)
     assert all(r.measured == float(ck.calibration.task_state(r.band_peak)) for r in records)
-    assert np.median(np.diff([r.t for r in records])) == pytest.approx(0.1, rel=0.01)
+    # The first ticks slew onto the grid of the clock, by SLEW of a period each; from then on they lie on it.
+    assert np.median(np.diff([r.t for r in records[SETTLED:]])) == pytest.approx(0.1, rel=0.01)
     assert status["trained"]["image"]["threshold"] == used and status["trained"]["control_rate"] == 10.0
