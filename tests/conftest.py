@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import os
 
 # Before torch loads, here and in every process a test starts: xdist workers share the two
@@ -128,37 +127,12 @@ def _needs_collection(item: pytest.Item) -> bool:
     return "killed_run" in getattr(item, "fixturenames", ())
 
 
-# Files whose time is mostly a wait on the 15 Hz clock of real-time twins (a daemon that drums for
-# seconds, a score that plays): one uses little of a core, so each is put between two files that
-# compute, and xdist's two workers tend to run one of each at a time.
-WAITING = {
-    "test_eval_agreement.py",
-    "test_fleet.py",
-    "test_play.py",
-    "test_wheel.py",
-    "test_floods.py",
-    "test_reliability_daemon.py",
-    "test_view.py",
-    "test_daemon_checkpoint.py",
-}
-
-
-def _interleaved(files: list[Path]) -> list[Path]:
-    """`files` in turns: a waiting file, then one that computes, while both kinds last."""
-    waiting = [f for f in files if f.name in WAITING]
-    computing = [f for f in files if f.name not in WAITING]
-    turns = itertools.zip_longest(waiting, computing)
-    return [f for pair in turns for f in pair if f is not None]
-
-
 @pytest.hookimpl(trylast=True)
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The files with slow tests first (waiting and computing ones in turns), so that xdist's
-    workers end together, each file's tests together; those on the killed collection last, so
-    that it runs beside the rest."""
-    slow_files = list(dict.fromkeys(item.path for item in items if item.get_closest_marker("slow")))
-    rank = {path: k for k, path in enumerate(_interleaved(slow_files))}
-    items.sort(key=lambda item: (_needs_collection(item), rank.get(item.path, len(rank))))  # stable
+    """The files with slow tests first, so that xdist's workers end together, each file's tests
+    together; those on the killed collection last, so that it runs beside the rest."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: (_needs_collection(item), item.path not in slow_files))  # stable
 
 
 def pytest_itemcollected(item: pytest.Item) -> None:

@@ -13,7 +13,6 @@ import site
 import subprocess
 import sys
 import venv
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -56,22 +55,10 @@ def _venv(folder: Path, wheel: Path, without_realsense: bool = False) -> Path:
     return folder / "bin"
 
 
-def _env(bin_dir: Path) -> dict[str, str]:
+def _run(bin_dir: Path, cwd: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     env["PATH"] = f"{bin_dir}:{env['PATH']}"
-    return env
-
-
-def _run(bin_dir: Path, cwd: Path, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [bin_dir / "dtxd", *args], cwd=cwd, env=_env(bin_dir), capture_output=True, text=True, timeout=timeout
-    )
-
-
-def _start(bin_dir: Path, cwd: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen(
-        [bin_dir / "dtxd", *args], cwd=cwd, env=_env(bin_dir), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    return subprocess.run([bin_dir / "dtxd", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def _landed(stderr: str) -> tuple[int, int]:
@@ -80,80 +67,40 @@ def _landed(stderr: str) -> tuple[int, int]:
     return int(asked), int(landed)
 
 
-def _config(path: Path) -> Path:
-    """Only the endpoint: the model and everything else are the wheel's defaults."""
-    path.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
-    return path
-
-
-@dataclass
-class Drumming:
-    """A venv with the wheel, and `dtxd run --sim` started from it in `cwd`."""
-
-    bin_dir: Path
-    cwd: Path
-    proc: subprocess.Popen
-
-    def done(self) -> tuple[int, str]:
-        _, err = self.proc.communicate(timeout=120)
-        return self.proc.returncode, err
-
-
-@pytest.fixture(scope="module")
-def drumming(wheel: Path, tmp_path_factory) -> dict[str, Drumming]:
-    """Both venvs' daemons, started at once: each waits on the 15 Hz clock of its twins."""
-    root = tmp_path_factory.mktemp("venvs")
-    full, blocked = _venv(root / "venv", wheel), _venv(root / "no-realsense", wheel, without_realsense=True)
-    empty = root / "empty"
-    empty.mkdir()
-    runs = {
-        "wheel": (full, empty, _config(root / "dtxd.toml"), "20"),
-        "no-realsense": (blocked, root, _config(root / "no-realsense.toml"), "15"),
-    }
-    started = {
-        name: Drumming(
-            bin_dir,
-            cwd,
-            _start(bin_dir, cwd, "--config", str(cfg), "run", "--sim", "--seconds", seconds, "--status-every", "5"),
-        )
-        for name, (bin_dir, cwd, cfg, seconds) in runs.items()
-    }
-    yield started
-    for run in started.values():
-        if run.proc.poll() is None:
-            run.proc.kill()
-            run.proc.wait()
-
-
 @pytest.mark.slow
-def test_the_installed_wheel_strikes_constant_targets_from_an_empty_folder(drumming: dict[str, Drumming]) -> None:
-    run = drumming["wheel"]
-    venv_dir, empty = run.bin_dir.parent, run.cwd
-    where = _run(run.bin_dir, empty, "--version")
+def test_the_installed_wheel_strikes_constant_targets_from_an_empty_folder(wheel: Path, tmp_path: Path) -> None:
+    bin_dir = _venv(tmp_path / "venv", wheel)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    where = _run(bin_dir, empty, "--version")
     assert where.returncode == 0, where.stderr
     origin = subprocess.check_output(
-        [run.bin_dir / "python", "-c", "import dtxd; print(dtxd.__file__)"], cwd=empty, text=True
+        [bin_dir / "python", "-c", "import dtxd; print(dtxd.__file__)"], cwd=empty, text=True
     )
-    assert str(venv_dir) in origin and str(ROOT) not in origin  # the wheel's dtxd, not the checkout's
-    code, err = run.done()
-    assert code == 0, err[-3000:]
-    asked, landed = _landed(err)
-    assert asked >= 6 and landed >= asked - 2, err[-2000:]  # a Constant target every 2 s
+    assert str(tmp_path / "venv") in origin and str(ROOT) not in origin  # the wheel's dtxd, not the checkout's
+    cfg = tmp_path / "dtxd.toml"  # only the endpoint: the model and everything else are the wheel's defaults
+    cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
+    done = _run(bin_dir, empty, "--config", str(cfg), "run", "--sim", "--seconds", "20", "--status-every", "5")
+    assert done.returncode == 0, done.stderr[-3000:]
+    asked, landed = _landed(done.stderr)
+    assert asked >= 6 and landed >= asked - 2, done.stderr[-2000:]  # a Constant target every 2 s
     assert not any(empty.iterdir())  # nothing written into the working folder
 
 
 @pytest.mark.slow
-def test_without_pyrealsense2_the_default_drums_on_the_servo_and_mic_twins(drumming: dict[str, Drumming]) -> None:
-    run = drumming["no-realsense"]
-    hidden = subprocess.run([run.bin_dir / "python", "-c", "import pyrealsense2"], capture_output=True, text=True)
+def test_without_pyrealsense2_the_default_drums_on_the_servo_and_mic_twins(wheel: Path, tmp_path: Path) -> None:
+    bin_dir = _venv(tmp_path / "venv", wheel, without_realsense=True)
+    hidden = subprocess.run([bin_dir / "python", "-c", "import pyrealsense2"], capture_output=True, text=True)
     assert hidden.returncode != 0 and "No module named 'pyrealsense2'" in hidden.stderr
-    code, err = run.done()
-    assert code == 0, err[-3000:]
-    assert "running without the camera" in err
-    asked, landed = _landed(err)
-    assert asked >= 4 and landed >= asked - 2, err[-2000:]
+    cfg = tmp_path / "dtxd.toml"
+    cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
+    done = _run(bin_dir, tmp_path, "--config", str(cfg), "run", "--sim", "--seconds", "15", "--status-every", "5")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "running without the camera" in done.stderr
+    asked, landed = _landed(done.stderr)
+    assert asked >= 4 and landed >= asked - 2, done.stderr[-2000:]
     # A model that sees images cannot run there: one line naming the extra, EX_UNAVAILABLE.
-    sees = run.cwd / "sees.toml"
+    sees = tmp_path / "sees.toml"
     sees.write_text(f'[daemon]\nmodel = "{ROOT / "models" / "dtxnet-3+.pt"}"\n')
-    refused = _run(run.bin_dir, run.cwd, "--config", str(sees), "run", "--sim", "--seconds", "5")
+    refused = _run(bin_dir, tmp_path, "--config", str(sees), "run", "--sim", "--seconds", "5")
     assert refused.returncode == 69 and "pip install 'dtxd[camera]'" in refused.stderr.splitlines()[-1]
