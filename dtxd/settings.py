@@ -72,6 +72,7 @@ INT_RANGES: dict[str, tuple[int, int, str]] = {
     "xm430.baudrate": (9600, 4_500_000, "bit/s"),
     "xm430.ids": (0, 252, ""),
     "xm430.retries": (0, 10, ""),
+    "planner.tolerance": (0, 2, "ticks"),
     "d435.width": (16, 1920, "px"),
     "d435.height": (16, 1080, "px"),
     "d435.fps": (1, 90, "frames/s"),

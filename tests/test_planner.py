@@ -16,6 +16,7 @@ from dtxd.control.task import ControlTask, LockstepClock, TickRecord
 from dtxd.control.timeline import make_pattern
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.config import ControlConfig, PlannerConfig
+from dtxd.perception.task import task_loss
 
 
 def _run(world, checkpoint: Checkpoint, planner: PlannerConfig, pattern: str, ticks: int) -> list[TickRecord]:
@@ -36,19 +37,60 @@ def test_the_presets_build_the_paper_optimiser_or_wrap_it(small_model: Path) -> 
     assert ready.needs_image == paper.needs_image  # a 3+ needs its camera frame either way
 
 
+TARGET = torch.tensor([0, 0, 0, 1.0, 0, 0, 0, 0])
+
+
+def _push(optimiser) -> tuple[torch.Tensor, torch.Tensor]:
+    """L_control and o of full torque on both motors for the horizon, from one state, under TARGET."""
+    h0 = optimiser._h0(np.array([0.2, -0.3, 1.0, -1.0, 0.0, 0.0]), np.zeros((3, 64, 64)))
+    with torch.no_grad():
+        (loss,), (o,) = optimiser._losses(h0, torch.full((1, 8, 2), 0.3), TARGET)
+    return loss, o
+
+
 def test_quiet_weighs_the_ready_planners_untargeted_steps_and_the_paper_keeps_its_loss(small_model: Path) -> None:
     ck = Checkpoint(small_model)
     paper = dtxnet(ck, ControlConfig(), PlannerConfig(preset="paper", quiet=5.0), SafetyConfig())
     ready = dtxnet(ck, ControlConfig(), PlannerConfig(quiet=5.0), SafetyConfig())
     assert paper.optimiser.quiet == 1.0 and ready.inner.optimiser.quiet == 5.0
-    h0 = ready.inner.optimiser._h0(np.array([0.2, -0.3, 1.0, -1.0, 0.0, 0.0]), np.zeros((3, 64, 64)))
-    u, target = torch.full((1, 8, 2), 0.3), torch.tensor([0, 0, 0, 1.0, 0, 0, 0, 0])
-    with torch.no_grad():
-        (l5,), (o,) = ready.inner.optimiser._losses(h0, u, target)
-        (l1,), _ = paper.optimiser._losses(h0, u, target)
-    off = (target == 0).float()
+    (l5, o), (l1, _) = _push(ready.inner.optimiser), _push(paper.optimiser)
+    off = (TARGET == 0).float()
     assert float((off * o**2).mean()) > 1e-6  # the model predicts some sound off the target tick
     assert float(l5 - l1) == pytest.approx(4.0 * float((off * o**2).mean()), rel=1e-4, abs=1e-7)
+
+
+def test_a_tolerant_objective_counts_a_strike_a_tick_off_as_on_time_and_misses_as_the_paper_does() -> None:
+    target = np.array([0, 0, 0, 1.0, 0, 0, 0, 0])
+    strikes = np.zeros((5, 8))
+    strikes[0, 3] = strikes[1, 2] = strikes[2, 4] = 1.0  # on time, a tick early, a tick late
+    strikes[3, 6] = 1.0  # three ticks late; strikes[4]: silence
+    paper, tolerant = (
+        task_loss(target, strikes, 10, dim=1, quiet=2),
+        task_loss(target, strikes, 10, dim=1, quiet=2, tolerance=1),
+    )
+    np.testing.assert_allclose(tolerant[:3], 0.0)  # the paper charges both the miss and the strike for [1], [2]
+    assert paper[1] == paper[2] == pytest.approx((10 + 2) / 8) and paper[0] == 0.0
+    np.testing.assert_allclose(tolerant[3:], paper[3:])  # far off or silent: the paper's cost
+    torch_loss = task_loss(torch.tensor(target), torch.tensor(strikes), 10, dim=1, quiet=2, tolerance=1)
+    np.testing.assert_allclose(torch_loss.numpy(), tolerant)
+
+
+def test_the_ready_planner_minimises_the_tolerant_objective_and_the_paper_keeps_its_own(small_model: Path) -> None:
+    ck = Checkpoint(small_model)
+    paper = dtxnet(ck, ControlConfig(), PlannerConfig(preset="paper", tolerance=1), SafetyConfig())
+    ready = dtxnet(ck, ControlConfig(), PlannerConfig(tolerance=1), SafetyConfig())
+    assert paper.optimiser.tolerance == 0 and ready.inner.optimiser.tolerance == 1
+    loss, o = _push(ready.inner.optimiser)
+    assert float(loss) == pytest.approx(
+        float(task_loss(TARGET, o[None], 10, dim=1, quiet=2.0, tolerance=1)[0]), rel=1e-6
+    )
+
+
+def test_a_tolerance_past_two_ticks_is_refused(tmp_path: Path) -> None:
+    bad = tmp_path / "dtxd.toml"
+    bad.write_text("[planner]\ntolerance = 3\n")
+    with pytest.raises(ConfigError, match=r"planner\.tolerance"):
+        load(bad)
 
 
 def test_between_targets_the_ready_posture_holds_the_arm_at_the_middle_of_the_soft_limits(

@@ -126,7 +126,7 @@ def test_every_checkpoint_meets_the_same_states_and_its_own_plan(cfg, branches) 
 
 
 def test_the_oracle_plans_better_in_the_true_world_than_silence(cfg, branches) -> None:
-    quiet = ranking.objective_quiet(cfg)
+    quiet = ranking.objective(cfg).quiet
     silent = [i for i, u in enumerate(branches[0].sequences) if not np.any(u[1:])]
     assert len(silent) == 1
     oracle = [float(task_loss(b.target, b.true_o[0], quiet=quiet)) for b in branches]
@@ -141,10 +141,11 @@ def _pairwise_auc(score: np.ndarray, good: np.ndarray) -> float:
 
 
 def test_the_figures_are_computed_from_the_candidates_and_in_range(cfg, branches) -> None:
-    alpha, quiet = cfg.control.alpha, ranking.objective_quiet(cfg)
+    goal = ranking.objective(cfg)
+    alpha, quiet = cfg.control.alpha, cfg.planner.quiet
     for b in branches:
         true_o, model_o, objective = b.candidates(DEFAULT)
-        m = ranking.state_metrics(b, DEFAULT, alpha, quiet)
+        m = ranking.state_metrics(b, DEFAULT, goal)
         true_objective = task_loss(b.target, true_o, alpha, dim=1, quiet=quiet)
         assert m["objective_rank_corr"] == pytest.approx(spearmanr(objective, true_objective).statistic, nan_ok=True)
         good = ranking.good_sequences(true_o, b.target, b.lead)
@@ -154,7 +155,7 @@ def test_the_figures_are_computed_from_the_candidates_and_in_range(cfg, branches
         assert m["o_auc"] == pytest.approx(_pairwise_auc(model_o[:, j], good), nan_ok=True)
         assert m["true_objective_auc"] == pytest.approx(_pairwise_auc(-true_objective, good), nan_ok=True)
         assert m["best_true_objective"] <= min(m["plan_true_objective"], m["pick_true_objective"])
-    s = ranking.summarise(branches, DEFAULT, alpha, quiet)
+    s = ranking.summarise(branches, DEFAULT, goal)
     assert s["objective_rank_corr_states"] == STATES
     for key in ("objective_rank_corr", "o_rank_corr"):
         assert -1 <= s[key] <= 1 or s[f"{key}_states"] == 0

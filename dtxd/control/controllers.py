@@ -163,4 +163,5 @@ def dtxnet(
     """The DTXNET controller of a checkpoint under the planner's preset."""
     if planner.preset == "paper":
         return BPTTControl(DTXNetController(checkpoint, control))
-    return Ready(BPTTControl(DTXNetController(checkpoint, control, planner.quiet)), planner, safety)
+    optimiser = DTXNetController(checkpoint, control, planner.quiet, planner.tolerance)
+    return Ready(BPTTControl(optimiser), planner, safety)

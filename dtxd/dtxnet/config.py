@@ -83,6 +83,10 @@ class PlannerConfig:
     # loss charges a strike a tick off its target o^2 and a missed one alpha o_target^2, so it
     # strikes whenever a target is near, on the tick or not.
     quiet: float = 2.0  # README "Planner presets": 2 of 1-10, lockstep eval
+    # `ready` only: a target costs the best o within this many ticks of it, and no o that near a
+    # target costs anything (task_loss): a strike a tick off counts as on time, as the eval's hits
+    # do. 0 is the paper's L_control (docs/experiments.md "A tolerant objective").
+    tolerance: int = 0
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:

@@ -58,10 +58,13 @@ def _require_finite(what: str, x: np.ndarray | torch.Tensor) -> None:
 class DTXNetController:
     """Optimises the command sequence of one DTXNET, period after period."""
 
-    def __init__(self, checkpoint: Checkpoint, config: ControlConfig | None = None, quiet: float = 1.0) -> None:
-        """`quiet` weighs L_control where no target is asked (1: the paper's loss; PlannerConfig.quiet)."""
+    def __init__(
+        self, checkpoint: Checkpoint, config: ControlConfig | None = None, quiet: float = 1.0, tolerance: int = 0
+    ) -> None:
+        """`quiet` weighs L_control where no target is asked, `tolerance` the ticks a strike may be off
+        (1 and 0: the paper's loss; PlannerConfig)."""
         self.checkpoint = checkpoint
-        self.quiet = quiet
+        self.quiet, self.tolerance = quiet, tolerance
         self.model = checkpoint.model
         self.config = config or ControlConfig()
         c = self.config
@@ -118,7 +121,7 @@ class DTXNetController:
 
     def _losses(self, h0: torch.Tensor, u: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         o = self.model.rollout(h0.expand(len(u), -1), u).o[..., 0]  # (batch, T)
-        return task_loss(target, o, self.config.alpha, dim=1, quiet=self.quiet), o
+        return task_loss(target, o, self.config.alpha, dim=1, quiet=self.quiet, tolerance=self.tolerance), o
 
     def step(
         self,

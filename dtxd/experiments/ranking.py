@@ -215,7 +215,7 @@ class PlannerObjective:
             raise ValueError(f"{path}: f_init over a history of ticks is not scored yet; only s(t) alone (history 1)")
         self.trained = trained_settings(cfg, self.checkpoint)
         self.planner = dtxnet(self.checkpoint, cfg.control, cfg.planner, SafetyConfig.of(cfg))
-        self.alpha, self.quiet = cfg.control.alpha, objective_quiet(cfg)
+        self.objective = objective(cfg)
 
     def score(self, obs: Observation, target: np.ndarray, sequences: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Predicted o(1..T) and L_control of each sequence (n, T, motors) from the state of `obs`."""
@@ -230,13 +230,27 @@ class PlannerObjective:
         with torch.no_grad():
             h0 = model.init_state(joints, image)
             o = model.rollout(h0.expand(len(u), -1), u).o[..., 0]
-            loss = task_loss(goal, o, self.alpha, dim=1, quiet=self.quiet)
+            loss = self.objective(goal, o)
         return o.numpy().astype(float), loss.numpy().astype(float)
 
 
-def objective_quiet(cfg: Config) -> float:
-    """The weight of L_control where no target is asked, as the config's planner runs it (the paper's: 1)."""
-    return 1.0 if cfg.planner.preset == "paper" else cfg.planner.quiet
+@dataclass(frozen=True)
+class Objective:
+    """L_control as the config's planner minimises it (Eq. 5), one value a sequence (paper: quiet 1, tolerance 0)."""
+
+    alpha: float
+    quiet: float = 1.0
+    tolerance: int = 0
+
+    def __call__(self, target, o):
+        return task_loss(target, o, self.alpha, dim=1, quiet=self.quiet, tolerance=self.tolerance)
+
+
+def objective(cfg: Config) -> Objective:
+    """The objective of the config's planner: `paper` keeps the paper's loss, `ready` its quiet and tolerance."""
+    if cfg.planner.preset == "paper":
+        return Objective(cfg.control.alpha)
+    return Objective(cfg.control.alpha, cfg.planner.quiet, cfg.planner.tolerance)
 
 
 def _check_alike(visitor: Trained, models: dict[str, PlannerObjective]) -> None:
@@ -391,10 +405,10 @@ def good_sequences(true_o: np.ndarray, target: np.ndarray, lead: int, near: int 
     return window.max(axis=1) >= GOOD * target[j]
 
 
-def state_metrics(branch: Branch, name: str, alpha: float, quiet: float) -> dict:
+def state_metrics(branch: Branch, name: str, goal: Objective) -> dict:
     """One checkpoint's ranking figures at one state, from the true and the predicted o of its candidates."""
     true_o, model_o, objective = branch.candidates(name)
-    true_objective = task_loss(branch.target, true_o, alpha, dim=1, quiet=quiet)
+    true_objective = goal(branch.target, true_o)
     j = branch.lead - 1
     good = good_sequences(true_o, branch.target, branch.lead)
     exact = good_sequences(true_o, branch.target, branch.lead, near=0)
@@ -418,9 +432,9 @@ def state_metrics(branch: Branch, name: str, alpha: float, quiet: float) -> dict
     }
 
 
-def summarise(branches: Sequence[Branch], name: str, alpha: float, quiet: float) -> dict:
+def summarise(branches: Sequence[Branch], name: str, goal: Objective) -> dict:
     """One checkpoint's figures over the states: the mean of each state's, its standard error, how many define it."""
-    rows = [state_metrics(b, name, alpha, quiet) for b in branches]
+    rows = [state_metrics(b, name, goal) for b in branches]
     out: dict = {}
     for key in rows[0]:
         values = np.array([r[key] for r in rows], float)
@@ -443,7 +457,7 @@ def rank(cfg: Config, checkpoints: Sequence[str], seeds: Sequence[int], states: 
     branches = branch_all(cfg, checkpoints, seeds, states, jobs)
     if not branches:
         raise ValueError(f"the visiting runs of seeds {list(seeds)} came to no state 1-6 ticks before a target")
-    alpha, quiet = cfg.control.alpha, objective_quiet(cfg)
+    goal = objective(cfg)
     doc = {
         "seeds": list(seeds),
         "states_per_seed": states,
@@ -452,12 +466,10 @@ def rank(cfg: Config, checkpoints: Sequence[str], seeds: Sequence[int], states: 
         "candidates": {k: branches[0].kinds.count(k) for k in dict.fromkeys(branches[0].kinds)} | {"plan": 1},
         "visiting": {"model": str(cfg.daemon.model), "planner": dataclasses.asdict(cfg.planner), "targets": "random"},
         "good": f"true o >= {GOOD:g} x the asked o within +-{NEAR} tick of the target tick",
-        "objective": {"alpha": alpha, "quiet": quiet},
-        "checkpoints": {
-            name: {"sha256": file_hash(name), **summarise(branches, name, alpha, quiet)} for name in checkpoints
-        },
-        "missed": _missed(branches, checkpoints, alpha, quiet),
-        "per_state": [_row(b, checkpoints, alpha, quiet) for b in branches],
+        "objective": dataclasses.asdict(goal),
+        "checkpoints": {name: {"sha256": file_hash(name), **summarise(branches, name, goal)} for name in checkpoints},
+        "missed": _missed(branches, checkpoints, goal),
+        "per_state": [_row(b, checkpoints, goal) for b in branches],
         "wall_s": time.monotonic() - started,
         "jobs": jobs,
         "config": json.loads(json.dumps(dataclasses.asdict(cfg), default=list)),
@@ -475,16 +487,16 @@ def _no_nan(x):
     return None if isinstance(x, float) and math.isnan(x) else x
 
 
-def _missed(branches: Sequence[Branch], checkpoints: Sequence[str], alpha: float, quiet: float) -> dict:
+def _missed(branches: Sequence[Branch], checkpoints: Sequence[str], goal: Objective) -> dict:
     """The figures on the states whose target the visiting run missed (the outside probe's states)."""
     missed = [b for b in branches if b.missed]
     return {
         "states": len(missed),
-        "checkpoints": {n: summarise(missed, n, alpha, quiet) for n in checkpoints} if missed else {},
+        "checkpoints": {n: summarise(missed, n, goal) for n in checkpoints} if missed else {},
     }
 
 
-def _row(b: Branch, checkpoints: Sequence[str], alpha: float, quiet: float) -> dict:
+def _row(b: Branch, checkpoints: Sequence[str], goal: Objective) -> dict:
     """One state's line of the document: where it is, and each checkpoint's figures there."""
     return {
         "seed": b.seed,
@@ -492,7 +504,7 @@ def _row(b: Branch, checkpoints: Sequence[str], alpha: float, quiet: float) -> d
         "lead": b.lead,
         "asked": float(b.target[b.lead - 1]),
         "missed": b.missed,
-        "by_checkpoint": {n: state_metrics(b, n, alpha, quiet) for n in checkpoints},
+        "by_checkpoint": {n: state_metrics(b, n, goal) for n in checkpoints},
     }
 
 

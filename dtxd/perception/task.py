@@ -67,18 +67,38 @@ def hit_volume(o: np.ndarray, onset: int) -> float:
     return float(np.max(o[onset : onset + 2]))
 
 
-def task_loss(o_target: Array, o: Array, alpha: float = ALPHA, dim: int | None = None, quiet: float = 1.0) -> Array:
+def task_loss(
+    o_target: Array, o: Array, alpha: float = ALPHA, dim: int | None = None, quiet: float = 1.0, tolerance: int = 0
+) -> Array:
     """L_o (eq. loss): alpha (o_target - o)^2 where o_target > 0, else (o_target - o)^2, averaged.
 
     Numpy arrays (metrics, oracle) or torch tensors (training, the control optimiser). `dim`
     keeps the other dimensions: one loss per candidate sequence at control time. `quiet`
-    weighs the steps without a target (1 in the paper; PlannerConfig.quiet).
+    weighs the steps without a target (1 in the paper; PlannerConfig.quiet). With `tolerance`
+    k > 0 (beyond the paper; PlannerConfig.tolerance) a target costs its best o within k steps
+    of it, and no o within k steps of a target costs anything: a strike k steps off counts as
+    on time, as the eval's hits do.
     """
     asked = o_target > 0
-    # where(asked, alpha, quiet) spelt with operators that numpy and torch share, exactly as where.
-    weight = alpha * asked + quiet * ~asked
-    squared = weight * (o_target - o) ** 2
+    if tolerance == 0:
+        # where(asked, alpha, quiet) spelt with operators that numpy and torch share, exactly as where.
+        weight = alpha * asked + quiet * ~asked
+        squared = weight * (o_target - o) ** 2
+    else:
+        squared = _tolerant(o_target, o, asked, alpha, quiet, tolerance)
     return squared.mean() if dim is None else squared.mean(dim)
+
+
+def _tolerant(o_target: Array, o: Array, asked: Array, alpha: float, quiet: float, k: int) -> Array:
+    """Per step: alpha times the best (o_target - o)^2 within k steps at a target, quiet o^2 away from every target."""
+    steps = o.shape[-1]
+    best, near = None, asked
+    for d in range(-k, k + 1):
+        index = np.clip(np.arange(steps) + d, 0, steps - 1)  # the horizon's edge stands in for steps past it
+        error = (o_target - o[..., index]) ** 2
+        best = error if best is None else (best + error - abs(best - error)) / 2  # min, in numpy and torch alike
+        near = near | asked[..., index]
+    return alpha * asked * best + quiet * ~near * o**2
 
 
 def calibrate(v: np.ndarray, noise_margin: float = 12.0) -> SoundCalibration:
