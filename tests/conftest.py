@@ -29,6 +29,7 @@ from dtxd.offline.collect import collect
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate
 from sim.world import World
+from tests.support import cores
 from tests.support.loopback import wait_for
 
 
@@ -121,6 +122,27 @@ def _built_once(config: pytest.Config, name: str, build: Callable[[Path], Path])
         raise
     done.write_text(str(path))
     return path
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    return cores.workers()
+
+
+def _batch(item: pytest.Item | None) -> bool:
+    return item is not None and item.get_closest_marker("batch") is not None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
+    """A real-time test runs in a core slot, a batch test outside them under SCHED_IDLE (support/cores.py)."""
+    cores.configure(_shared_root(item.config) / "core-slots")
+    if _batch(item):
+        cores.release_slot()
+    else:
+        cores.hold_slot()
+    yield
+    if nextitem is None or _batch(nextitem) or nextitem.path != item.path:
+        cores.release_slot()
 
 
 def _needs_collection(item: pytest.Item) -> bool:

@@ -18,6 +18,7 @@ def test_sim_speed_reports_realtime_multiples() -> None:
     assert r["frame_640x480_ms_median"] > 0
 
 
+@pytest.mark.batch
 def test_runner_writes_one_json_with_machine_and_versions(tmp_path: Path) -> None:
     out = tmp_path / "results.json"
     assert main(["sim_speed", "--quick", "--out", str(out)]) == 0
@@ -34,6 +35,7 @@ def test_runner_names_an_unknown_benchmark() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.batch  # its figures are checked for consistency, not bounded
 def test_collect_wall_times_a_lockstep_collection_that_writes_every_step() -> None:
     from benchmarks import collect_wall
 
@@ -43,6 +45,7 @@ def test_collect_wall_times_a_lockstep_collection_that_writes_every_step() -> No
     assert r["camera_workers"] == 2 and r["camera_in_the_loop_wall_s"] > 0
 
 
+@pytest.mark.batch
 def test_the_soak_names_each_overrun_tick_and_the_gc_passes_within_it() -> None:
     import gc
     import types

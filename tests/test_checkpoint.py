@@ -17,6 +17,8 @@ from dtxd.perception.task import SoundCalibration
 from dtxd.settings import ConfigError
 from tests.support.checkpoints import SHIPPED, variant
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 
 def _with(cfg: Config, section: str, **values) -> Config:
     return dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})

@@ -22,6 +22,8 @@ from dtxd.dtxnet.train import TrainConfig
 from dtxd.perception.image import ImageConfig
 from tests.support.checkpoints import SHIPPED
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 BIG = 10**400
 MISSING = object()  # the field is deleted
 # Values that are wrong for any field: each field adds those of its own kind.

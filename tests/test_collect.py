@@ -18,6 +18,8 @@ from dtxd.control.safety import SafetyConfig
 from dtxd.dataset import open_run, raw_frames
 from dtxd.dtxnet.config import BabbleConfig
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 
 def test_a_killed_collection_leaves_a_readable_run(killed_run) -> None:
     path, flushed = killed_run
@@ -86,6 +88,7 @@ def test_a_wrong_serial_port_is_named(tmp_path: Path, capsys) -> None:
     assert not (tmp_path / "x.zarr").exists()
 
 
+@pytest.mark.slow
 def test_a_controller_run_records_the_default_model_striking_constant_targets(tmp_path: Path) -> None:
     out, model = tmp_path / "control.zarr", "models/default/dtxnet-1-.pt"
     args = ["collect", "--sim", "--lockstep", "--steps", "75", "--seed", "100", "--controller", model]

@@ -22,6 +22,8 @@ from dtxd.cli import main
 from dtxd.config import Config, load
 from dtxd.settings import EMPTY_MEANS_DEFAULT, INT_RANGES, RANGES, ConfigError, _allowed
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 BIG = "1" + "0" * 400  # a 400-digit integer: beyond float, fine for TOML and Python's int
 # Ranges that a section's dataclass checks itself, so that RANGES and INT_RANGES leave them out.
 OWN_RANGES = {

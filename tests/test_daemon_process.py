@@ -102,6 +102,7 @@ def test_ctrl_c_on_dtxd_sim_stops_it_cleanly_with_the_torque_off(small_model: Pa
         assert fault not in text, text[-3000:]
 
 
+@pytest.mark.slow
 def test_a_slow_optimiser_overruns_are_counted_and_the_loop_skips_ahead(small_model: Path, tmp_path: Path) -> None:
     # A real optimisation made slow by its settings: 300 candidates a round over 60 steps, every tick
     # (the paper's planner: the ready posture would not plan without a target).

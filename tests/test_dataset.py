@@ -11,6 +11,8 @@ import pytest
 
 from dtxd.dataset import DatasetError, DatasetWriter, Step, open_run, raw_frames
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 
 def _step(i: int) -> Step:
     return Step(

@@ -7,6 +7,8 @@ import torch
 
 from dtxd.dtxnet.model import TYPES, DTXNet, DTXNetConfig
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 
 def _inputs(batch: int = 4, horizon: int = 8):
     g = torch.Generator().manual_seed(0)

@@ -26,6 +26,8 @@ from dtxd.dtxnet.train import TrainConfig, evaluate, train
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate, task_loss
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 # 60 % trains: the validation part (24 s of babbling) then holds several hits.
 CFG = TrainConfig(epochs=5, batch_size=32, seed=0, train_fraction=0.6)
 
@@ -61,6 +63,7 @@ def test_a_window_never_spans_a_skipped_step() -> None:
     assert clean.tolist() == [True] * 8 + [False] * 4 + [True] * 4  # starts 8..11 reach across 11 -> 12
 
 
+@pytest.mark.slow
 def test_a_trained_3plus_beats_predicting_silence(windows, trained) -> None:
     w, _, _ = windows
     b = w.batch(w.val)
@@ -69,6 +72,7 @@ def test_a_trained_3plus_beats_predicting_silence(windows, trained) -> None:
     assert trained.best_val_L_o < 0.9 * silence
 
 
+@pytest.mark.slow
 def test_selection_keeps_the_epoch_with_the_lowest_validation_L_o(windows, trained) -> None:
     w, _, _ = windows
     val = [r.val.L_o for r in trained.history]
@@ -83,6 +87,7 @@ def test_training_is_deterministic_with_a_seed(windows) -> None:
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_a_checkpoint_holds_what_reproduces_it(tmp_path: Path, windows, trained) -> None:
     w, cal, run = windows
     meta = [{"path": str(run.path), "id": run.dataset_id, "steps": run.n_steps}]
@@ -100,6 +105,7 @@ def test_a_checkpoint_holds_what_reproduces_it(tmp_path: Path, windows, trained)
         )
 
 
+@pytest.mark.slow
 def test_corrupt_and_mismatched_checkpoints_are_named(tmp_path: Path, windows, trained) -> None:
     w, cal, _ = windows
     bad = tmp_path / "bad.pt"
@@ -117,13 +123,9 @@ def test_corrupt_and_mismatched_checkpoints_are_named(tmp_path: Path, windows, t
         Checkpoint(tmp_path / "missing.pt")
 
 
-def test_the_controller_sends_u_of_step_1_within_limits_and_improves_on_its_candidates(
-    tmp_path: Path, windows, trained
-) -> None:
-    w, cal, _ = windows
-    path = tmp_path / "m.pt"
-    checkpoint.save(path, trained, CFG, w.normalisation, cal, ImageConfig(), [])
-    ck = Checkpoint(path)
+def test_the_controller_sends_u_of_step_1_within_limits_and_improves_on_its_candidates(windows, small_model) -> None:
+    w, _, _ = windows  # the session's 3+ is trained on the same run and split
+    ck = Checkpoint(small_model)
     ctl = DTXNetController(ck, ControlConfig())
     joints = ck.normalisation.invert(w.joints[100].numpy())
     target = np.array([0, 0, 0, 1.0, 0, 0, 0, 0])

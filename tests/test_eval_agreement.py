@@ -9,6 +9,7 @@ import pytest
 
 from dtxd.config import load
 from dtxd.experiments.evaluate import run_one
+from tests.support.cores import computing
 
 SECONDS = 30.0
 SEEDS = range(5)
@@ -23,9 +24,10 @@ def _hits_and_score(r: dict) -> np.ndarray:
 @pytest.mark.parametrize("controller", ["type0", "default"])  # default: 1- under the ready planner
 def test_real_time_agrees_with_lockstep_within_the_seeds_spread(controller: str) -> None:
     cfg = load(MODELS / "sim.toml")
-    lockstep = np.array(
-        [_hits_and_score(run_one(cfg, controller, "random", SECONDS, s, MODELS, None, True)) for s in SEEDS]
-    )
+    with computing():  # the lockstep runs keep no clock: they yield the cores to the real-time tests
+        lockstep = np.array(
+            [_hits_and_score(run_one(cfg, controller, "random", SECONDS, s, MODELS, None, True)) for s in SEEDS]
+        )
     real_time = _hits_and_score(run_one(cfg, controller, "random", SECONDS, 0, MODELS, None, False))
     mean, spread = lockstep.mean(axis=0), lockstep.std(axis=0)
     # One real-time run against five lockstep seeds: three spreads (a five-seed spread is itself

@@ -13,6 +13,7 @@ from dtxd.cli import main
 
 
 @pytest.mark.slow
+@pytest.mark.batch
 def test_a_tiny_lockstep_eval_over_two_seeds_writes_its_table_json_and_plots(
     small_model: Path, tmp_path: Path, capsys
 ) -> None:
@@ -48,6 +49,7 @@ def test_a_tiny_lockstep_eval_over_two_seeds_writes_its_table_json_and_plots(
     assert "| 3+ | constant | 2 |" in capsys.readouterr().out
 
 
+@pytest.mark.batch
 def test_lockstep_runs_are_deterministic_per_seed(small_model: Path) -> None:
     from dtxd.config import Config
     from dtxd.experiments.evaluate import run_lockstep, tick_series

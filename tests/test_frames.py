@@ -14,6 +14,8 @@ from dtxd.dataset import open_run, raw_frames
 from dtxd.offline.collect import collect
 from dtxd.offline.frames import AHEAD
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 
 def _collect(tmp_path: Path, workers: int, steps: int = 40) -> Path:
     cfg = Config()

@@ -28,6 +28,8 @@ from dtxd.offline.collect import ControlRun, collect
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 K = 3
 CFG = TrainConfig(epochs=2, batch_size=64, train_fraction=0.6, history=K)
 STEPS = 80  # ticks of the recorded control run: ready holds and plans both come in it

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 COLLECT = ["collect", "--sim", "--lockstep", "--steps", "3"]
 
 
@@ -37,6 +39,7 @@ def _journal_run(args: list[str], tmp_path: Path) -> list[str]:
     return _journal_lines(_journal_start(args, tmp_path))
 
 
+@pytest.mark.slow
 def test_under_the_journal_every_line_starts_with_its_priority_and_has_no_time_of_its_own(tmp_path: Path) -> None:
     lines = [line for line in _journal_run(["--log-level", "debug", *COLLECT], tmp_path) if line.strip()]
     logged = [line for line in lines if re.match(r"<[0-7]>", line)]
@@ -60,6 +63,7 @@ def test_the_level_comes_from_the_option_then_the_config(tmp_path: Path) -> None
     assert any(line.startswith("<6>") for line in loud)
 
 
+@pytest.mark.slow
 def test_off_the_journal_lines_keep_their_time_and_level(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "dtxd.cli", *COLLECT, "--out", str(tmp_path / "run.zarr")]
     env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}

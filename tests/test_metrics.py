@@ -11,6 +11,8 @@ import torch
 from dtxd.experiments.metrics import match, score
 from dtxd.perception.task import onsets, task_loss
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 
 def test_task_loss_weights_target_steps_by_alpha() -> None:
     target = np.array([0, 1.0, 0, 0])

@@ -17,6 +17,8 @@ from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import RISE_MIN, RISE_RATIO, SoundCalibration, onsets
 from sim.world import World
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 # The shipped calibration (models/sim.toml): o as the eval measures it.
 CALIBRATION = SoundCalibration(0.003626474761404097, 0.0731508731842041)
 

@@ -9,6 +9,8 @@ from dtxd.perception.image import ImageConfig, ImagePipeline, flow, silhouette
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration, calibrate
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 FS = 48_000
 
 

@@ -18,6 +18,8 @@ from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.config import ControlConfig, PlannerConfig
 from dtxd.perception.task import task_loss
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 
 def _run(world, checkpoint: Checkpoint, planner: PlannerConfig, pattern: str, ticks: int) -> list[TickRecord]:
     robot = WorldRobot(world, checkpoint.image_config, checkpoint.calibration, 3200)

@@ -22,6 +22,8 @@ from dtxd.experiments import ranking
 from dtxd.perception.task import onsets, task_loss
 from sim.world import World
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 DEFAULT = str(assets.path(assets.DEFAULT_MODEL))
 PAPER_1 = str(assets.models() / "dtxnet-1-.pt")
 STATES = 5

@@ -5,10 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from dtxd.cli import main
 from dtxd.dataset import open_run, raw_frames
 from dtxd.view.readback import times
+
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
 
 MODELS = Path(__file__).parents[1] / "models"  # the shipped 3+ gives the silent arm its calibration
 PANELS = ("/camera", "/dtxnet/silhouette", "/dtxnet/flow", "/joints/angle/shoulder", "/joints/angle/elbow")

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from dtxd.experiments.scaling import plot, points
+
+pytestmark = pytest.mark.batch  # computation only: no clock, no time bound
 
 SCALING = Path(__file__).resolve().parents[1] / "docs" / "results" / "scaling"
 

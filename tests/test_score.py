@@ -9,6 +9,8 @@ import pytest
 
 from dtxd.clients.score import ScoreError, VolumeCurve, read_score
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 TPB = 480  # ticks per quarter note
 
 

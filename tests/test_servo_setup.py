@@ -104,6 +104,7 @@ def test_the_twin_refuses_a_hardware_error_for_a_servo_it_does_not_have() -> Non
 
 
 # -- dtxd servo setup -------------------------------------------------------------------------
+@pytest.mark.slow
 def test_setup_gives_factory_servos_the_arms_settings_and_a_second_run_changes_nothing(
     factory_bus, tmp_path: Path, capsys
 ) -> None:

@@ -11,6 +11,8 @@ from dtxd.perception.sound import band_peak
 from sim.params import SoundParams
 from sim.sound import DrumSynth
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 FS = 48_000
 N = FS // 15
 

@@ -16,6 +16,8 @@ from sim.params import WorldParams
 from sim.vary import KNOBS, drawn, varied
 from sim.world import World
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "models"
 

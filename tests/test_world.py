@@ -12,6 +12,8 @@ from dtxd.dtxnet.config import BabbleConfig
 from dtxd.perception.sound import band_peak
 from sim.world import World
 
+pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
+
 FS = 48_000
 
 

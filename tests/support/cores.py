@@ -1,0 +1,100 @@
+"""How the xdist workers share the cores: the tests that keep a clock first, those that only compute after.
+
+Most of the suite waits on the 15 Hz clock of a twin: a worker that runs such a test holds one
+of as many slots as there are cores. A test marked `batch` (lockstep runs, training, fuzzing:
+it keeps no clock and bounds no time) holds none and runs under SCHED_IDLE, so a worker beyond
+the cores fills the time the real-time tests spend waiting, and yields the CPU whenever they
+need it. `computing()` does the same for a block inside a real-time test.
+
+Leaving SCHED_IDLE needs root (CAP_SYS_NICE) or an RLIMIT_NICE that allows it; without root no
+test is put there and the suite runs one worker a core (`workers`), as fairly shared cores keep
+the ticks of two real-time tests but not of three.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+CAN_IDLE = os.geteuid() == 0
+_slots: Path | None = None
+_held: int | None = None  # the file descriptor of the slot this worker holds
+
+
+def workers() -> int:
+    """xdist's worker count for `-n auto`: one a core, and one more for the batch tests where they can idle."""
+    cores = os.cpu_count() or 1
+    return cores + 1 if CAN_IDLE else cores
+
+
+def configure(folder: Path) -> None:
+    """Share the slots in `folder`, the same for all the workers of a run."""
+    global _slots
+    folder.mkdir(parents=True, exist_ok=True)
+    _slots = folder
+
+
+def _schedule(batch: bool) -> None:
+    """Every thread of this process under SCHED_IDLE if `batch`, else under the normal policy.
+
+    SCHED_IDLE, not only nice 19: a waking real-time thread preempts an idle-policy one at once.
+    Linux sets the policy thread by thread; children inherit it.
+    """
+    if not CAN_IDLE:
+        return
+    policy = os.SCHED_IDLE if batch else os.SCHED_OTHER
+    for tid in os.listdir("/proc/self/task"):
+        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+            os.sched_setscheduler(int(tid), policy, os.sched_param(0))
+
+
+def _free_slot() -> int | None:
+    """The locked descriptor of a slot no worker holds, or None if all are held."""
+    assert _slots is not None
+    for i in range(os.cpu_count() or 1):
+        fd = os.open(_slots / f"slot{i}", os.O_CREAT | os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            continue
+        return fd
+    return None
+
+
+def hold_slot() -> None:
+    """Run under the normal policy in one of the core slots, waiting for one to free if all are held."""
+    global _held
+    _schedule(batch=False)
+    while _held is None and _slots is not None:
+        _held = _free_slot()
+        if _held is None:
+            time.sleep(0.02)
+
+
+def release_slot() -> None:
+    """Give the core slot up (if held) and run as a batch test."""
+    global _held
+    if _held is not None:
+        os.close(_held)  # closing the descriptor releases its lock
+        _held = None
+    _schedule(batch=True)
+
+
+@contextmanager
+def computing() -> Iterator[None]:
+    """A block of a real-time test that only computes: it runs as a batch test does, then takes a slot again."""
+    held = _held is not None
+    release_slot()
+    try:
+        yield
+    finally:
+        if held:
+            hold_slot()
+        else:
+            _schedule(batch=False)
