@@ -16,9 +16,11 @@ from dtxd.config import Config
 from dtxd.control.build import Policy, build_task, dtxnet_policy, world_robot
 from dtxd.control.task import LockstepClock
 from dtxd.control.timeline import make_pattern
+from dtxd.dataset import open_run
 from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.control import ControlStep, DTXNetController
-from dtxd.experiments import ranking
+from dtxd.dtxnet.data import split_windows
+from dtxd.experiments import counterfactual, ranking
 from dtxd.perception.task import onsets, task_loss
 from sim.world import World
 
@@ -201,3 +203,26 @@ def test_the_benchmark_compares_the_default_and_the_paper_1_on_the_same_states()
     assert set(r["checkpoints"]) == {"default", "paper 1-"}
     assert r["checkpoints"]["default"]["path"] == DEFAULT and "per_state" not in r
     assert r["config"]["planner"]["preset"] == "ready" and r["candidates_per_state"] == 51
+
+
+def test_counterfactual_windows_are_each_states_candidates_as_training_rows(branches, lockstep_run) -> None:
+    cf = counterfactual.windows_of(branches, DEFAULT)
+    per_state = len(branches[0].kinds) + 1  # the shared candidates and the visiting plan
+    assert len(cf["u"]) == len(cf["o"]) == per_state * len(branches)
+    w = split_windows([open_run(lockstep_run)], 8, Checkpoint(DEFAULT).calibration, 0.6)
+    both = counterfactual.with_counterfactuals(w, cf)
+    np.testing.assert_array_equal(both.val, w.val)  # validation stays on the datasets alone
+    np.testing.assert_array_equal(both.train[: len(w.train)], w.train)
+    b = both.batch(both.train[len(w.train) :])
+    np.testing.assert_allclose(b["joints"].numpy(), w.normalisation.apply(cf["joints"]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(b["u"].numpy(), cf["u"], atol=1e-7)
+    np.testing.assert_allclose(b["target_o"][..., 0].numpy(), cf["o"], atol=1e-7)
+    first = branches[0]
+    np.testing.assert_array_equal(cf["joints"][0], first.joints)
+    np.testing.assert_array_equal(cf["o"][per_state - 1], first.scored[DEFAULT].plan_true_o)
+    assert np.all(cf["u"][:, 0] == np.repeat([x.applied for x in branches], per_state, axis=0))  # u(0) as applied
+
+
+def test_counterfactual_training_refuses_a_type_that_needs_more_than_o(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="1- only"):
+        counterfactual.train_with(assets.models() / "dtxnet-3+.pt", tmp_path / "w.npz", [], tmp_path / "m.pt", None)

@@ -83,6 +83,7 @@ class Branch:
     seed: int
     tick: int
     lead: int  # ticks from this state to its target, the first asked tick of the horizon
+    joints: np.ndarray  # s(t): the joint state the planners start from
     target: np.ndarray  # o_target(1..T)
     applied: np.ndarray  # u(0), the command being applied
     o_now: float  # o the visiting run measured at this tick
@@ -298,6 +299,7 @@ def _branch(state: _State, seed: int, cfg: Config, visit: _Visit, models: dict[s
         seed,
         state.tick,
         state.lead,
+        np.array(state.obs.joints, float),
         state.horizon,
         state.applied,
         visit.measured[state.tick],
