@@ -18,7 +18,6 @@ from collections.abc import Callable
 from sim.dxl_bus import DxlBusTwin
 from sim.mic_twin import MicTwin
 from sim.params import WorldParams
-from sim.sound import drum_filter
 from sim.world import MOTORS, World
 
 log = logging.getLogger(__name__)
@@ -115,7 +114,6 @@ class TwinRig:
 
     def run_realtime(self) -> None:
         """Advance the world at wall-clock pace in a background thread until close()."""
-        drum_filter()  # the drum's filter, imported now and not at the first strike, mid-run
         self._thread = threading.Thread(target=self._realtime, name="twin-rig", daemon=True)
         self._thread.start()
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from sim.params import SoundParams
 
-# Resonator state below this is inaudible (-140 dB full scale): skip filtering a silent head.
+# A partial's amplitude below this is inaudible (-140 dB full scale): skip synthesising a silent head.
 _SILENT = 1e-7
 
 
@@ -23,11 +23,11 @@ class DrumSynth:
         self._rng = rng
         fs = params.sample_rate
         modes = np.array(params.modes, dtype=float)
-        w = 2.0 * np.pi * modes[:, 0] / fs
-        r = np.exp(-1.0 / (modes[:, 1] * fs))
-        self._b = np.stack([np.zeros_like(w), modes[:, 2] * r * np.sin(w)], axis=1)
-        self._a = np.stack([np.ones_like(w), -2.0 * r * np.cos(w), r * r], axis=1)
-        self._zi = np.zeros((len(modes), 2))
+        # The resonator as the imaginary part of a complex one-pole with pole p = r e^(iw):
+        # z(n) = p z(n-1) + g x(n), y(n) = Im z(n); whole blocks at once in numpy, no filter loop.
+        self._log_pole = -1.0 / (modes[:, 1] * fs) + 2j * np.pi * modes[:, 0] / fs
+        self._gain = modes[:, 2]
+        self._ring = np.zeros(len(modes), dtype=complex)  # z of each partial after the last sample
         self._pending: list[tuple[int, float]] = []  # (sample index, impulse height)
         self._sample = 0  # index of the next sample to synthesise
         self._whine_phase = 0.0
@@ -53,14 +53,20 @@ class DrumSynth:
                 later.append((index, height))
         self._pending = later
         out = self._noise(n, joint_speed, torque)
-        if excitation.any() or np.abs(self._zi).max() > _SILENT:
-            lfilter = drum_filter()
-
-            for k in range(len(self._zi)):
-                y, self._zi[k] = lfilter(self._b[k], self._a[k], excitation, zi=self._zi[k])
-                out += y
+        if excitation.any() or np.abs(self._ring).max() > _SILENT:
+            out += self._resonate(excitation)
         self._sample += n
         return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+    def _resonate(self, excitation: np.ndarray) -> np.ndarray:
+        """The partials summed over one block: the ringing carried in, plus each impulse's ring from its sample on."""
+        n = len(excitation)
+        powers = np.exp(self._log_pole[:, None] * np.arange(n + 1))  # p^0 .. p^n, per partial
+        z = self._ring[:, None] * powers[:, 1:]
+        for k in np.flatnonzero(excitation):
+            z[:, k:] += (self._gain * excitation[k])[:, None] * powers[:, : n - k]
+        self._ring = z[:, -1]
+        return z.imag.sum(axis=0)
 
     def _noise(self, n: int, joint_speed: np.ndarray, torque: np.ndarray) -> np.ndarray:
         """Room hiss, gear noise growing with joint speed, and PWM whine growing with torque."""
@@ -72,14 +78,3 @@ class DrumSynth:
         phase = self._whine_phase + step * np.arange(n)
         self._whine_phase = float((phase[-1] + step) % (2.0 * np.pi))
         return noise + whine_amp * np.sin(phase)
-
-
-def drum_filter():
-    """scipy's lfilter, imported on first use: scipy.signal is slow to import, and renderers never need it.
-
-    Whatever runs the world in real time calls this first (`TwinRig`), or the first strike would
-    stall the world for that long.
-    """
-    from scipy.signal import lfilter
-
-    return lfilter

@@ -62,3 +62,23 @@ def test_a_strike_lands_on_its_sample() -> None:
     block = synth.block(N, np.zeros(2), np.zeros(2))
     assert not block[:1001].any()
     assert block[1001] != 0.0
+
+
+def test_the_partials_ring_as_the_two_pole_resonators_of_scipys_lfilter() -> None:
+    from scipy.signal import lfilter
+
+    params = SoundParams(room_noise=0.0, motor_noise_per_speed=0.0)
+    synth = DrumSynth(params, np.random.default_rng(0))
+    strikes = [(0.0, 1.0), (0.3, 0.4), (0.31, 2.0), (1.2, 0.05)]  # s, m/s: two close, one soft
+    for t, speed in strikes:
+        synth.strike(t, speed)
+    out = np.concatenate([synth.block(N + k % 2, np.zeros(2), np.zeros(2)) for k in range(30)])
+    x = np.zeros(len(out))
+    for t, speed in strikes:
+        x[round(t * FS)] += params.gain_per_speed * speed
+    want = np.zeros(len(out))
+    for f, tau, g in params.modes:  # g r^n sin(w n): b = (0, g r sin w), a = (1, -2 r cos w, r^2)
+        w, r = 2 * np.pi * f / FS, np.exp(-1.0 / (tau * FS))
+        want += lfilter([0.0, g * r * np.sin(w)], [1.0, -2 * r * np.cos(w), r * r], x)
+    np.testing.assert_allclose(out, want, atol=1e-6)  # float32 output
+    assert np.abs(want).max() > 0.1

@@ -119,7 +119,8 @@ def train_with(like: Path, windows: Path, datasets: Sequence[Path], out: Path, s
     print(f"{len(w.train)} dataset and {len(cf['u'])} counterfactual training windows", file=sys.stderr)
     result = train(model, with_counterfactuals(w, cf), cfg)
     datasets_meta = [{"path": str(r.path), "id": r.dataset_id, "steps": r.n_steps} for r in runs]
-    datasets_meta.append({"path": str(windows), "counterfactual": meta, "windows": len(cf["u"])})
+    rows = int(cf["u"].shape[0] * (cf["u"].shape[1] + 1))
+    datasets_meta.append({"path": str(windows), "id": file_hash(windows)[:12], "steps": rows, "counterfactual": meta})
     checkpoint.save(
         out,
         result,

@@ -234,11 +234,7 @@ def _recorder(recorder: Recorder, rerun: Path | None, out: Path, cfg: Config, lo
 def _camera(robot, recorder, cfg: Config):
     """The recorder, behind worker processes that render the frames when the world runs in lockstep."""
     if isinstance(robot, WorldRobot) and not robot.render:
-        from sim.sound import drum_filter
-
-        camera = DeferredCamera(robot.world, robot.background, cfg.image, recorder, cfg.collect.camera_workers)
-        drum_filter()  # the first strike would import scipy.signal (2 s) mid-run: do it while the workers start
-        return camera
+        return DeferredCamera(robot.world, robot.background, cfg.image, recorder, cfg.collect.camera_workers)
     return recorder
 
 
