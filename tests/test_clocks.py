@@ -103,8 +103,9 @@ def test_at_times_land_on_the_daemons_clock_with_the_senders_offset(daemon, sess
         _sync("bob")
         # 5 s from now on each sender's own clock: bob's reads time.time() - 1, carol's (never synced) is taken
         # as the daemon's own.
-        for sender, now in (("bob", time.time() - 1.0), ("carol", time.time() + INJECTED)):
+        for sender, skew in (("bob", -1.0), ("carol", INJECTED)):
             asked = time.monotonic()
+            now = time.time() + skew  # read after `asked`: bob's request must not age carol's clock reading
             request(ZCFG, "sim", "cmd/target", {"sender": sender, "volume": 1.0, "at": now + 5.0})
             answered = time.monotonic()
             [hit] = [t for t in daemon.timeline.pending(asked) if t.sender == sender]

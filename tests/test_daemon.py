@@ -50,7 +50,15 @@ def _collect(daemon: Daemon, zcfg: ZenohConfig, name: str, until: Callable[[list
 
 
 def test_status_names_the_robot_the_model_and_the_mode(daemon, zcfg) -> None:
-    st = request(zcfg, None, "status", None)  # the only daemon alive is found by liveliness
+    replies: list[dict] = []
+
+    def says_run() -> bool:  # the only daemon alive is found by liveliness
+        replies.append(request(zcfg, None, "status", None))
+        return replies[-1]["mode"] == "run"
+
+    # Just started, it may still hold safe while a sensor catches up (running_in_thread).
+    assert wait_for(says_run, 10), replies[-1]
+    st = replies[-1]
     assert st["ok"] and st["robot"] == "sim" and st["mode"] == "run"
     assert st["model"]["type"] == "3+" and len(st["model"]["sha256"]) == 64
     assert st["planner"]["preset"] == "ready" and st["controller"] == "DTXNET 3+ + ready posture"
