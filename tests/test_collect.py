@@ -7,6 +7,8 @@ it leaves must open, follow the paper's torque rule step by step, and train (tes
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -125,3 +127,10 @@ def test_exploration_noise_without_a_controller_is_refused(tmp_path: Path, capsy
     assert main(args) == 78  # EX_CONFIG
     assert "give --controller MODEL" in capsys.readouterr().err
     assert not (tmp_path / "x.zarr").exists()
+
+
+def test_babbling_and_the_oracle_load_without_torch() -> None:
+    # torch is seconds of import (more on a small robot computer); only a DTXNET model needs it
+    code = "import sys, dtxd.offline.collect, dtxd.experiments.oracle; print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "False", done.stdout

@@ -11,7 +11,7 @@ from dtxd.config import Config
 from dtxd.control.robot import WorldRobot
 from dtxd.control.safety import Safety, SafetyConfig
 from dtxd.control.task import ControlTask, LockstepClock
-from dtxd.dtxnet.control import ControlStep
+from dtxd.dtxnet.step import ControlStep
 from dtxd.experiments.metrics import score
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import RISE_MIN, RISE_RATIO, SoundCalibration, onsets

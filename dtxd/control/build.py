@@ -11,6 +11,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from dtxd.config import Config
 from dtxd.control.controllers import dtxnet
@@ -19,7 +20,9 @@ from dtxd.control.safety import EstopLatch, Safety, SafetyConfig
 from dtxd.control.task import Controller, ControlTask, LockstepClock, Staleness, TickRecord, WallClock
 from dtxd.control.timeline import Pattern, Timeline
 from dtxd.control.trained import Trained, trained_settings
-from dtxd.dtxnet.checkpoint import Checkpoint
+
+if TYPE_CHECKING:  # torch: only a DTXNET policy needs it, and its caller has loaded the checkpoint
+    from dtxd.dtxnet.checkpoint import Checkpoint
 
 Listener = Callable[[TickRecord, Observation | None], None]
 WATCHDOG_UNIT = 0.020  # s per unit of the servos' Bus Watchdog ([xm430] watchdog)

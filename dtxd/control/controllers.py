@@ -5,15 +5,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dtxd.control.babble import RandomTorque
 from dtxd.control.robot import Observation
 from dtxd.control.safety import SafetyConfig
-from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.dtxnet.config import BabbleConfig, ControlConfig, PlannerConfig
-from dtxd.dtxnet.control import ControlStep, DTXNetController
+from dtxd.dtxnet.step import ControlStep
+
+if TYPE_CHECKING:  # torch: the DTXNET controllers import it when they are made (`dtxnet`)
+    from dtxd.dtxnet.checkpoint import Checkpoint
+    from dtxd.dtxnet.control import DTXNetController
 
 
 def _hold(u: np.ndarray, horizon: int) -> ControlStep:
@@ -161,6 +165,8 @@ def dtxnet(
     checkpoint: Checkpoint, control: ControlConfig, planner: PlannerConfig, safety: SafetyConfig
 ) -> BPTTControl | Ready:
     """The DTXNET controller of a checkpoint under the planner's preset."""
+    from dtxd.dtxnet.control import DTXNetController  # torch: imported by the controllers that need it
+
     if planner.preset == "paper":
         return BPTTControl(DTXNetController(checkpoint, control))
     optimiser = DTXNetController(checkpoint, control, planner.quiet, planner.tolerance)

@@ -26,7 +26,7 @@ import numpy as np
 from dtxd.control.robot import BusFault, Observation, Robot
 from dtxd.control.safety import Safety, excursion
 from dtxd.control.timeline import Pattern, Timeline, next_horizon
-from dtxd.dtxnet.control import ControlStep, NonFiniteError
+from dtxd.dtxnet.step import ControlStep, NonFiniteError
 from dtxd.perception.task import onsets
 
 log = logging.getLogger(__name__)

@@ -11,11 +11,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import SoundCalibration
 from dtxd.settings import ConfigError
+
+if TYPE_CHECKING:  # torch: only a DTXNET policy needs it, and its caller has loaded the checkpoint
+    from dtxd.dtxnet.checkpoint import Checkpoint
 
 log = logging.getLogger("dtxd")
 

@@ -22,7 +22,8 @@ import numpy as np
 from dtxd.config import Config
 from dtxd.control.robot import Observation, WorldRobot
 from dtxd.control.safety import Safety, SafetyConfig
-from dtxd.dtxnet.control import ControlConfig, ControlStep
+from dtxd.dtxnet.config import ControlConfig
+from dtxd.dtxnet.step import ControlStep
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration, task_loss
 from sim.world import World

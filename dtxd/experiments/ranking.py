@@ -46,7 +46,7 @@ from dtxd.control.timeline import make_pattern
 from dtxd.control.trained import Trained, trained_settings
 from dtxd.dtxnet.checkpoint import Checkpoint, file_hash
 from dtxd.dtxnet.config import ControlConfig
-from dtxd.dtxnet.control import ControlStep
+from dtxd.dtxnet.step import ControlStep
 from dtxd.experiments.oracle import Oracle, OracleConfig
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration, onsets, task_loss

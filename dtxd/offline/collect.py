@@ -34,7 +34,6 @@ from dtxd.control.task import Controller, ControlTask, LockstepClock, TickRecord
 from dtxd.control.timeline import Pattern, make_pattern
 from dtxd.control.trained import trained_settings
 from dtxd.dataset import DatasetWriter
-from dtxd.dtxnet.checkpoint import Checkpoint
 from dtxd.offline.frames import DeferredCamera
 from dtxd.versions import versions
 
@@ -156,6 +155,8 @@ def _plan(cfg: Config, control: ControlRun | None) -> Plan:
             return baseline_policy(cfg, _explored(_oracle(cfg, robot), control, cfg))
 
         return Plan(cfg, oracle, True, make_pattern(control.targets, c.rate, c.seed))
+    from dtxd.dtxnet.checkpoint import Checkpoint  # torch: babbling and the oracle run without it
+
     checkpoint = Checkpoint(control.model)
     policy = dtxnet_policy(cfg, checkpoint)  # o and the images as the model was trained with them
     trained = policy.trained
