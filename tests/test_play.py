@@ -233,7 +233,7 @@ def _f1(ticks: list[tuple[int, float]], hits: list[tuple[int, float]], times: li
 
 
 @pytest.mark.slow
-def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path, tmp_path: Path, capsys) -> None:
+def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path, tmp_path: Path) -> None:
     notes = [(4 * k + (2 if k % 2 else 0), 36, 70) for k in range(7)]  # 7 notes, 3 s and 1 s apart: 12 s
     path = _midi(tmp_path / "one.mid", {"drums": notes})
     beats = [b * 0.5 for b, _, _ in notes]
@@ -242,8 +242,12 @@ def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path,
     with zenoh.open(session_config(ZCFG, client=True)) as s:
         s.declare_subscriber("dtxd/sim/control", lambda m: ticks.append(_tick(m)))
         s.declare_subscriber("dtxd/sim/event/hit", lambda m: hits.append(_tick(m)))
-        assert main(["play", str(path), "--config", str(cli)]) == 0
-        start = float(re.search(r"start at (\d+\.\d+)", capsys.readouterr().out)[1])
+        # In a process of its own, as a user runs it: in this one its sending loop would share
+        # the GIL with the daemon's control loop, which no real play does.
+        cmd = [sys.executable, "-m", "dtxd.cli", "play", str(path), "--config", str(cli)]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr[-2000:]
+        start = float(re.search(r"start at (\d+\.\d+)", done.stdout)[1])
         by_play = _f1(ticks, hits, [start + t for t in beats])
         # The same hits, one `dtxd target --at` each, all sent before the first is due.
         start = time.time() + 2.0
