@@ -132,10 +132,13 @@ def _batch(item: pytest.Item | None) -> bool:
     return item is not None and item.get_closest_marker("batch") is not None
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    cores.configure(_shared_root(session.config) / "core-slots")
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
     """A real-time test runs in a core slot, a batch test outside them under SCHED_IDLE (support/cores.py)."""
-    cores.configure(_shared_root(item.config) / "core-slots")
     if _batch(item):
         cores.release_slot()
     else:
