@@ -128,8 +128,14 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
     return cores.workers()
 
 
-def _batch(item: pytest.Item | None) -> bool:
-    return item is not None and item.get_closest_marker("batch") is not None
+def _slots(item: pytest.Item | None) -> int | None:
+    """The core slots a test holds: 0 if `batch`, n if `cores(n)`, else 1; None for no test."""
+    if item is None:
+        return None
+    if item.get_closest_marker("batch"):
+        return 0
+    marker = item.get_closest_marker("cores")
+    return marker.args[0] if marker else 1
 
 
 def pytest_sessionstart(session: pytest.Session) -> None:
@@ -138,14 +144,15 @@ def pytest_sessionstart(session: pytest.Session) -> None:
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
-    """A real-time test runs in a core slot, a batch test outside them under SCHED_IDLE (support/cores.py)."""
-    if _batch(item):
-        cores.release_slot()
+    """A real-time test runs in core slots, a batch test outside them under SCHED_IDLE (support/cores.py)."""
+    slots = _slots(item)
+    if slots:
+        cores.hold_slots(slots)
     else:
-        cores.hold_slot()
+        cores.release_slots()
     yield
-    if nextitem is None or _batch(nextitem) or nextitem.path != item.path:
-        cores.release_slot()
+    if _slots(nextitem) != slots or nextitem.path != item.path:
+        cores.release_slots()
 
 
 def _needs_collection(item: pytest.Item) -> bool:
@@ -157,7 +164,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """The files with slow tests first, so that xdist's workers end together, each file's tests
     together; those on the killed collection last, so that it runs beside the rest."""
     slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: (_needs_collection(item), item.path not in slow_files))  # stable
+    many = {item.path for item in items if item.get_closest_marker("cores")}  # first: the slots are free then
+    items.sort(key=lambda item: (_needs_collection(item), item.path not in many, item.path not in slow_files))
 
 
 def pytest_itemcollected(item: pytest.Item) -> None:

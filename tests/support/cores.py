@@ -1,7 +1,8 @@
 """How the xdist workers share the cores: the tests that keep a clock first, those that only compute after.
 
 Most of the suite waits on the 15 Hz clock of a twin: a worker that runs such a test holds one
-of as many slots as there are cores. A test marked `batch` (lockstep runs, training, fuzzing:
+of as many slots as there are cores, and a test marked `cores(n)` (n daemons at once: a fleet)
+holds n. A test marked `batch` (lockstep runs, training, fuzzing:
 it keeps no clock and bounds no time) holds none and runs under SCHED_IDLE, so a worker beyond
 the cores fills the time the real-time tests spend waiting, and yields the CPU whenever they
 need it. `computing()` does the same for a block inside a real-time test.
@@ -23,7 +24,7 @@ from pathlib import Path
 
 CAN_IDLE = os.geteuid() == 0
 _slots: Path | None = None
-_held: int | None = None  # the file descriptor of the slot this worker holds
+_held: list[int] = []  # the file descriptors of the slots this worker holds
 
 
 def workers() -> int:
@@ -67,34 +68,46 @@ def _free_slot() -> int | None:
     return None
 
 
-def hold_slot() -> None:
-    """Run under the normal policy in one of the core slots, waiting for one to free if all are held."""
-    global _held
+def hold_slots(n: int = 1) -> None:
+    """Run under the normal policy holding n of the core slots, waiting for them to free if they are held.
+
+    A test of several slots takes them one by one as they free, so that the tests of one do not
+    starve it; one such test gathers at a time (the `gather` lock), so that two never hold a
+    part each and wait on each other.
+    """
     _schedule(batch=False)
-    while _held is None and _slots is not None:
-        _held = _free_slot()
-        if _held is None:
-            time.sleep(0.02)
+    if _slots is None or len(_held) == n:
+        return
+    release_slots(batch=False)
+    n = min(n, os.cpu_count() or 1)
+    with open(_slots / "gather", "w") as gather:
+        if n > 1:
+            fcntl.flock(gather, fcntl.LOCK_EX)  # released when the file closes
+        while len(_held) < n:
+            fd = _free_slot()
+            if fd is None:
+                time.sleep(0.02)
+            else:
+                _held.append(fd)
 
 
-def release_slot() -> None:
-    """Give the core slot up (if held) and run as a batch test."""
-    global _held
-    if _held is not None:
-        os.close(_held)  # closing the descriptor releases its lock
-        _held = None
-    _schedule(batch=True)
+def release_slots(batch: bool = True) -> None:
+    """Give the core slots up, and run as a batch test unless `batch` is False."""
+    while _held:
+        os.close(_held.pop())  # closing the descriptor releases its lock
+    if batch:
+        _schedule(batch=True)
 
 
 @contextmanager
 def computing() -> Iterator[None]:
-    """A block of a real-time test that only computes: it runs as a batch test does, then takes a slot again."""
-    held = _held is not None
-    release_slot()
+    """A block of a real-time test that only computes: it runs as a batch test does, then takes its slots again."""
+    held = len(_held)
+    release_slots()
     try:
         yield
     finally:
         if held:
-            hold_slot()
+            hold_slots(held)
         else:
             _schedule(batch=False)
