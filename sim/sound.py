@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from sim.params import SoundParams
@@ -25,7 +27,7 @@ class DrumSynth:
         modes = np.array(params.modes, dtype=float)
         # The resonator as the imaginary part of a complex one-pole with pole p = r e^(iw):
         # z(n) = p z(n-1) + g x(n), y(n) = Im z(n); whole blocks at once in numpy, no filter loop.
-        self._log_pole = -1.0 / (modes[:, 1] * fs) + 2j * np.pi * modes[:, 0] / fs
+        self._log_pole = tuple(-1.0 / (modes[:, 1] * fs) + 2j * np.pi * modes[:, 0] / fs)
         self._gain = modes[:, 2]
         self._ring = np.zeros(len(modes), dtype=complex)  # z of each partial after the last sample
         self._pending: list[tuple[int, float]] = []  # (sample index, impulse height)
@@ -61,7 +63,7 @@ class DrumSynth:
     def _resonate(self, excitation: np.ndarray) -> np.ndarray:
         """The partials summed over one block: the ringing carried in, plus each impulse's ring from its sample on."""
         n = len(excitation)
-        powers = np.exp(self._log_pole[:, None] * np.arange(n + 1))  # p^0 .. p^n, per partial
+        powers = _powers(self._log_pole, n)
         z = self._ring[:, None] * powers[:, 1:]
         for k in np.flatnonzero(excitation):
             z[:, k:] += (self._gain * excitation[k])[:, None] * powers[:, : n - k]
@@ -78,3 +80,11 @@ class DrumSynth:
         phase = self._whine_phase + step * np.arange(n)
         self._whine_phase = float((phase[-1] + step) % (2.0 * np.pi))
         return noise + whine_amp * np.sin(phase)
+
+
+@functools.lru_cache(maxsize=16)
+def _powers(log_pole: tuple[complex, ...], n: int) -> np.ndarray:
+    """p^0 .. p^n of each partial's pole, shared by every synth of these modes (a block is nearly always n long)."""
+    powers = np.exp(np.array(log_pole)[:, None] * np.arange(n + 1))
+    powers.flags.writeable = False
+    return powers
