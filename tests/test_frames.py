@@ -37,6 +37,16 @@ def test_camera_workers_record_the_loops_own_frames(tmp_path: Path) -> None:
     np.testing.assert_array_equal(frames, inline_frames)
 
 
+def test_a_collection_of_one_block_renders_in_one_worker(tmp_path: Path) -> None:
+    alive: list[int] = []  # the render workers alive at each tick
+
+    def count(done: int, total: int, counters: dict) -> None:
+        alive.append(len(multiprocessing.active_children()))
+
+    collect(Config(), tmp_path / "short.zarr", sim=True, steps=5, lockstep=True, progress=count)
+    assert Config().collect.camera_workers == 2 and alive == [1] * 5
+
+
 def test_camera_workers_must_be_a_small_count() -> None:
     with pytest.raises(ValueError, match=r"camera_workers must be in 0\.\.16, got 17"):
         dataclasses.replace(Config().collect, camera_workers=17)

@@ -34,7 +34,7 @@ from dtxd.control.task import Controller, ControlTask, LockstepClock, TickRecord
 from dtxd.control.timeline import Pattern, make_pattern
 from dtxd.control.trained import trained_settings
 from dtxd.dataset import DatasetWriter
-from dtxd.offline.frames import DeferredCamera
+from dtxd.offline.frames import BLOCK, DeferredCamera
 from dtxd.versions import versions
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,7 @@ def collect(
             "versions": versions(),
         }
         writer = DatasetWriter(out, attrs, rig.background)
-        recorder = _camera(robot, _recorder(Recorder(writer, c.raw_every), rerun, out, cfg, lockstep), cfg)
+        recorder = _camera(robot, _recorder(Recorder(writer, c.raw_every), rerun, out, cfg, lockstep), cfg, steps)
         safety = safety_for(cfg, policy.trained, brake=plan.brake)
         task = build_task(cfg, robot, rig.clock, policy, safety=safety, pattern=plan.pattern, listeners=[recorder])
         if progress is not None:
@@ -232,10 +232,15 @@ def _recorder(recorder: Recorder, rerun: Path | None, out: Path, cfg: Config, lo
     return Tee(recorder, RunRecording(rerun, out.stem, cfg.view, wait=lockstep))
 
 
-def _camera(robot, recorder, cfg: Config):
-    """The recorder, behind worker processes that render the frames when the world runs in lockstep."""
+def _camera(robot, recorder, cfg: Config, steps: int):
+    """The recorder, behind worker processes that render the frames when the world runs in lockstep.
+
+    No more workers than the run has blocks of ticks: a worker costs a second of imports, and
+    the blocks go to the workers in turn, so an extra one would get none.
+    """
     if isinstance(robot, WorldRobot) and not robot.render:
-        return DeferredCamera(robot.world, robot.background, cfg.image, recorder, cfg.collect.camera_workers)
+        workers = min(cfg.collect.camera_workers, -(-steps // BLOCK))
+        return DeferredCamera(robot.world, robot.background, cfg.image, recorder, workers)
     return recorder
 
 
