@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from scipy.stats import spearmanr
 
 from dtxd import assets
 from dtxd.config import Config
@@ -145,6 +144,8 @@ def _pairwise_auc(score: np.ndarray, good: np.ndarray) -> float:
 
 
 def test_the_figures_are_computed_from_the_candidates_and_in_range(cfg, branches) -> None:
+    from scipy.stats import spearmanr  # here, not at the top: every xdist worker imports the test files
+
     goal = ranking.objective(cfg)
     alpha, quiet = cfg.control.alpha, cfg.planner.quiet
     for b in branches:

@@ -9,7 +9,6 @@ import pytest
 
 from dtxd.cli import main
 from dtxd.dataset import open_run, raw_frames
-from dtxd.view.readback import times
 
 pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
 
@@ -19,6 +18,8 @@ TASK = ("/o/target", "/o/measured")
 
 
 def test_a_lockstep_eval_records_each_run_into_its_out_folder(tmp_path: Path, capsys) -> None:
+    from dtxd.view.readback import times  # rerun: imported by the worker that runs these only
+
     out = tmp_path / "eval"
     args = ["eval", "--lockstep", "--jobs", "1", "--controllers", "silent", "--targets", "constant,random"]
     assert main([*args, "--minutes", "0.05", "--models", str(MODELS), "--out", str(out), "--rerun"]) == 0
@@ -41,6 +42,8 @@ def test_an_eval_of_several_runs_refuses_a_single_rrd_file(tmp_path: Path, capsy
 
 
 def test_a_lockstep_collection_records_beside_its_dataset(tmp_path: Path, capsys) -> None:
+    from dtxd.view.readback import times  # rerun: imported by the worker that runs these only
+
     out = tmp_path / "babble.zarr"
     assert main(["collect", "--sim", "--lockstep", "--steps", "40", "--out", str(out), "--rerun"]) == 0
     rrd = tmp_path / "babble.rrd"

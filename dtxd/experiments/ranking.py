@@ -34,7 +34,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.stats import rankdata
 
 from dtxd.config import Config
 from dtxd.control.build import Policy, build_task, dtxnet_policy, safety_for, world_robot
@@ -383,11 +382,18 @@ def branch_all(cfg: Config, checkpoints: Sequence[str], seeds: Sequence[int], st
 # -- metrics --------------------------------------------------------------------------------
 
 
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks from 1, ties sharing their mean (scipy.stats is a slow import: only where ranks are taken)."""
+    from scipy.stats import rankdata
+
+    return rankdata(x)
+
+
 def spearman(a: np.ndarray, b: np.ndarray) -> float:
     """Spearman's rank correlation, ties sharing their mean rank; nan where either side is constant."""
     if np.ptp(a) == 0 or np.ptp(b) == 0:
         return math.nan
-    return float(np.corrcoef(rankdata(a), rankdata(b))[0, 1])
+    return float(np.corrcoef(_ranks(a), _ranks(b))[0, 1])
 
 
 def auc(score: np.ndarray, good: np.ndarray) -> float:
@@ -396,7 +402,7 @@ def auc(score: np.ndarray, good: np.ndarray) -> float:
     n_good, n_bad = int(good.sum()), int((~good).sum())
     if not n_good or not n_bad:
         return math.nan
-    ranks = rankdata(score)
+    ranks = _ranks(score)
     return float((ranks[good].sum() - n_good * (n_good + 1) / 2) / (n_good * n_bad))
 
 
