@@ -148,9 +148,11 @@ def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None):
     slots = _slots(item)
     if slots:
         cores.hold_slots(slots)
+        yield
     else:
         cores.release_slots()
-    yield
+        with cores.batch_running():
+            yield
     if _slots(nextitem) != slots or nextitem.path != item.path:
         cores.release_slots()
 

@@ -4,7 +4,7 @@ The two-arm test runs the rig of benchmarks/fleet.py: `dtxd router` and two `dtx
 daemons, `arm1` and `arm2`, as its clients on loopback, arm2's twin clock 0.3 s ahead;
 `dtxd play` plays a two-part score written with mido (26 s at 120 bpm, 13 bars): `left`
 (arm1) on beat 1 of every bar, `right` (arm2) on beat 1 of the odd bars, together with arm1,
-and on beat 2 of the even bars, alone.
+and on beat 2 of the even bars, alone. It plays with no batch test beside it (`cores.quiet`).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from dtxd.config import ZenohConfig
 from dtxd.daemon.bridge import Bridge
 from dtxd.router import open_router, router_config
 from dtxd.transport import ZenohConfigError, session_config
+from tests.support import cores
 from tests.support.loopback import free_port, listening, wait_for, wait_subscribed
 
 BARS = 13  # 2 s each at 120 bpm: 7 notes shared
@@ -47,7 +48,8 @@ def test_two_arms_play_one_score_in_time_over_a_router(fleet, tmp_path: Path) ->
     assert abs(rows["arm2"]["offset"] - 0.3) <= rows["arm2"]["uncertainty"] + 1e-3, rows
     assert abs(rows["arm1"]["offset"]) <= rows["arm1"]["uncertainty"] + 1e-3, rows
 
-    p = play(fleet, tmp_path, BARS)
+    with cores.quiet():  # beside a batch test the arms rebound onto the head several times a play
+        p = play(fleet, tmp_path, BARS)
     assert p.synced["arm2"] == pytest.approx(0.3, abs=0.002) and p.synced["arm1"] == pytest.approx(0.0, abs=0.002)
     kept = {"start": p.start, "parts": p.parts, "hits": p.seen.hits, "ticks": p.seen.ticks, "play": p.stdout}
     (tmp_path / "telemetry.json").write_text(json.dumps(kept))  # for a failure's post-mortem

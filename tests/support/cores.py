@@ -7,6 +7,12 @@ it keeps no clock and bounds no time) holds none and runs under SCHED_IDLE, so a
 the cores fills the time the real-time tests spend waiting, and yields the CPU whenever they
 need it. `computing()` does the same for a block inside a real-time test.
 
+SCHED_IDLE yields the CPU, not the rest of the machine: beside one idle-policy worker the two
+arms of the fleet test rebound onto the head after a strike several times a play (a memory-bound
+numpy loop under SCHED_IDLE did the same), against about one note in a hundred without it.
+`quiet()` holds the batch tests off for such a block: each batch test holds the `quiet` lock
+shared, and `quiet()` takes it alone, behind a turnstile that stops new batch tests meanwhile.
+
 Leaving SCHED_IDLE needs root (CAP_SYS_NICE) or an RLIMIT_NICE that allows it; without root no
 test is put there and the suite runs one worker a core (`workers`), as fairly shared cores keep
 the ticks of two real-time tests but not of three.
@@ -99,13 +105,53 @@ def release_slots(batch: bool = True) -> None:
         _schedule(batch=True)
 
 
+def _lock(name: str, mode: int) -> int | None:
+    """A descriptor holding the slots folder's lock `name` in `mode` (blocking); None outside a configured run."""
+    if _slots is None:
+        return None
+    fd = os.open(_slots / name, os.O_CREAT | os.O_RDWR)
+    fcntl.flock(fd, mode)
+    return fd
+
+
+def _unlock(fd: int | None) -> None:
+    if fd is not None:
+        os.close(fd)
+
+
+@contextmanager
+def batch_running() -> Iterator[None]:
+    """A batch test or block: the `quiet` lock shared, once no `quiet()` block waits at the turnstile."""
+    _unlock(_lock("turnstile", fcntl.LOCK_SH))
+    fd = _lock("quiet", fcntl.LOCK_SH)
+    try:
+        yield
+    finally:
+        _unlock(fd)
+
+
+@contextmanager
+def quiet() -> Iterator[None]:
+    """A block of a real-time test that no batch test runs beside: it waits for those running to end."""
+    turnstile = _lock("turnstile", fcntl.LOCK_EX)
+    try:
+        fd = _lock("quiet", fcntl.LOCK_EX)
+    finally:
+        _unlock(turnstile)  # the batch tests now wait on `quiet` itself
+    try:
+        yield
+    finally:
+        _unlock(fd)
+
+
 @contextmanager
 def computing() -> Iterator[None]:
     """A block of a real-time test that only computes: it runs as a batch test does, then takes its slots again."""
     held = len(_held)
     release_slots()
     try:
-        yield
+        with batch_running():
+            yield
     finally:
         if held:
             hold_slots(held)
