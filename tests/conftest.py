@@ -140,6 +140,11 @@ def _slots(item: pytest.Item | None) -> int | None:
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     cores.configure(_shared_root(session.config) / "core-slots")
+    # A shell starts `./dev test &` with SIGINT ignored, and an ignored signal stays ignored in
+    # every child: the tests' Ctrl-C (SIGINT) would then not reach a `dtxd play`. A handler
+    # resets to the default in a child, as a terminal starts a command.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.hookimpl(hookwrapper=True)

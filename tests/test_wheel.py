@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.cores import computing
 from tests.support.loopback import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,12 +35,19 @@ sys.meta_path.insert(0, _NoRealSense())
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
     build = [sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps", "--no-build-isolation", "-w", str(out)]
-    subprocess.run(build, check=True, capture_output=True, timeout=300)
+    with computing():  # pip keeps no clock: the core slot is free meanwhile
+        subprocess.run(build, check=True, capture_output=True, timeout=300)
     (path,) = out.glob("dtxd-*.whl")
     return path
 
 
 def _venv(folder: Path, wheel: Path, without_realsense: bool = False) -> Path:
+    """`_install` with the core slot given up meanwhile: venv and pip keep no clock."""
+    with computing():
+        return _install(folder, wheel, without_realsense)
+
+
+def _install(folder: Path, wheel: Path, without_realsense: bool) -> Path:
     """A venv with the wheel installed, the dev venv's packages on its path; its bin folder."""
     venv.create(folder, with_pip=False)
     py = folder / "bin" / "python"
