@@ -32,6 +32,7 @@ from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.experiments.metrics import match
 from dtxd.transport import session_config
+from tests.support import cores
 from tests.support.loopback import free_port, wait_for
 
 PORT = free_port()
@@ -239,7 +240,8 @@ def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path,
     beats = [b * 0.5 for b, _, _ in notes]
     ticks: list[tuple[int, float]] = []
     hits: list[tuple[int, float]] = []
-    with zenoh.open(session_config(ZCFG, client=True)) as s:
+    # No batch test beside it: under their load the arm rebounds onto the head (docs/results/diary.md).
+    with cores.quiet(), zenoh.open(session_config(ZCFG, client=True)) as s:
         s.declare_subscriber("dtxd/sim/control", lambda m: ticks.append(_tick(m)))
         s.declare_subscriber("dtxd/sim/event/hit", lambda m: hits.append(_tick(m)))
         # In a process of its own, as a user runs it: in this one its sending loop would share
@@ -247,18 +249,22 @@ def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path,
         cmd = [sys.executable, "-m", "dtxd.cli", "play", str(path), "--config", str(cli)]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr[-2000:]
-        start = float(re.search(r"start at (\d+\.\d+)", done.stdout)[1])
-        by_play = _f1(ticks, hits, [start + t for t in beats])
+        played = float(re.search(r"start at (\d+\.\d+)", done.stdout)[1])
+        by_play = _f1(ticks, hits, [played + t for t in beats])
         # The same hits, one `dtxd target --at` each, all sent before the first is due.
-        start = time.time() + 2.0
+        sent = time.time() + 2.0
         volume = VolumeCurve()(70)
         for t in beats:
-            assert main(["target", "--volume", str(volume), "--at", f"{start + t:.6f}", "--config", str(cli)]) == 0
-        assert wait_for(lambda: ticks[-1][1] > start + beats[-1] + 1.0, 30)
-        by_target = _f1(ticks, hits, [start + t for t in beats])
+            assert main(["target", "--volume", str(volume), "--at", f"{sent + t:.6f}", "--config", str(cli)]) == 0
+        assert wait_for(lambda: ticks[-1][1] > sent + beats[-1] + 1.0, 30)
+        by_target = _f1(ticks, hits, [sent + t for t in beats])
     print(f"one arm: F1 {by_play:.2f} by dtxd play, {by_target:.2f} by dtxd target")
+    heard = {
+        name: [round(t - t0, 2) for _, t in hits if -1 < t - t0 < beats[-1] + 1]
+        for name, t0 in (("play", played), ("target", sent))
+    }
     # No worse than by hand (one note of 7 is 0.07 to 0.14 of F1: a loaded machine's overrun may cost one).
-    assert by_play >= by_target - 0.15 and max(by_play, by_target) >= 0.8, (by_play, by_target)
+    assert by_play >= by_target - 0.15 and max(by_play, by_target) >= 0.8, (by_play, by_target, beats, heard)
 
 
 def _tick(sample) -> tuple[int, float]:
