@@ -9,7 +9,7 @@ need it. `computing()` does the same for a block inside a real-time test.
 
 SCHED_IDLE yields the CPU, not the rest of the machine: beside one idle-policy worker the two
 arms of the fleet test rebound onto the head after a strike several times a play (a memory-bound
-numpy loop under SCHED_IDLE did the same), against about one note in a hundred without it.
+numpy loop under SCHED_IDLE did the same), against a few notes in a hundred without it.
 `quiet()` holds the batch tests off for such a block: each batch test holds the `quiet` lock
 shared, and `quiet()` takes it alone, behind a turnstile that stops new batch tests meanwhile.
 
@@ -31,6 +31,7 @@ from pathlib import Path
 CAN_IDLE = os.geteuid() == 0
 _slots: Path | None = None
 _held: list[int] = []  # the file descriptors of the slots this worker holds
+_quiet = False  # this worker is inside quiet(): its own computing() must not wait for it
 
 
 def workers() -> int:
@@ -122,6 +123,9 @@ def _unlock(fd: int | None) -> None:
 @contextmanager
 def batch_running() -> Iterator[None]:
     """A batch test or block: the `quiet` lock shared, once no `quiet()` block waits at the turnstile."""
+    if _quiet:
+        yield
+        return
     _unlock(_lock("turnstile", fcntl.LOCK_SH))
     fd = _lock("quiet", fcntl.LOCK_SH)
     try:
@@ -133,14 +137,17 @@ def batch_running() -> Iterator[None]:
 @contextmanager
 def quiet() -> Iterator[None]:
     """A block of a real-time test that no batch test runs beside: it waits for those running to end."""
+    global _quiet
     turnstile = _lock("turnstile", fcntl.LOCK_EX)
     try:
         fd = _lock("quiet", fcntl.LOCK_EX)
     finally:
         _unlock(turnstile)  # the batch tests now wait on `quiet` itself
+    _quiet = True
     try:
         yield
     finally:
+        _quiet = False
         _unlock(fd)
 
 
