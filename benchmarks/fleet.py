@@ -145,7 +145,7 @@ def running_fleet(folder: Path, offsets: dict[str, float] = OFFSETS) -> Iterator
                 procs.append(subprocess.Popen(argv, stderr=stack.enter_context(logs[robot].open("w"))))
             zcfg = ZenohConfig(mode="client", connect=(endpoint,))
             with zenoh.open(session_config(zcfg, client=True)) as s:
-                if not wait_for(lambda: _all_running(zcfg, len(offsets)), 120):
+                if not wait_for(lambda: _all_running(zcfg, len(offsets)), 120, every=0.5):  # 8 clock queries a poll
                     raise RuntimeError("\n".join(f"{n}: {p.read_text()[-1500:]}" for n, p in logs.items()))
                 yield Fleet(folder / "cli.toml", zcfg, s, logs)
         finally:

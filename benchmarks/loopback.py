@@ -20,11 +20,11 @@ def listening(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def wait_for(cond: Callable[[], bool], seconds: float = 10.0) -> bool:
-    """Poll `cond` every 20 ms until it holds (True) or `seconds` pass (False)."""
+def wait_for(cond: Callable[[], bool], seconds: float = 10.0, every: float = 0.02) -> bool:
+    """Poll `cond` every `every` s until it holds (True) or `seconds` pass (False)."""
     deadline = time.monotonic() + seconds
     while not cond():
         if time.monotonic() > deadline:
             return False
-        time.sleep(0.02)  # the poll interval
+        time.sleep(every)
     return True

@@ -23,6 +23,7 @@ from dtxd.clients.client import ClientError, clock_of, request, status_all
 from dtxd.clients.play import ClockServer
 from dtxd.config import Config, DaemonConfig, ZenohConfig
 from dtxd.control.task import SLEW, LockstepClock, WallClock
+from dtxd.daemon.bridge import CLOCK_BURST
 from dtxd.daemon.clocks import Wall
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
@@ -166,7 +167,15 @@ def test_the_daemons_clock_queryable_gives_its_offset_and_status_all_shows_it(da
     [row] = status_all(ZCFG)
     assert row["robot"] == "sim" and row["mode"] == "run" and row["model"] == "1-"
     assert abs(row["offset"] - INJECTED) <= row["uncertainty"]
-    assert row["tick"] > 0 and -0.05 < row["tick_age"] < 1.0  # the last tick's time is on the daemon's clock
+    assert row["tick"] >= 0 and -0.05 < row["tick_age"] < 1.0  # tick 0 is the first; its time is on the daemon's clock
+
+
+def test_a_clock_that_is_busy_is_asked_again_and_still_gives_its_offset(daemon, session) -> None:
+    asked = [session.get("dtxd/sim/clock", timeout=5.0) for _ in range(2 * CLOCK_BURST)]  # all at once
+    replies = [next(iter(a)) for a in asked]
+    assert any(r.ok is None and "busy" in r.err.payload.to_bytes().decode() for r in replies)  # the bucket ran out
+    offset, uncertainty = clock_of(session, "sim")
+    assert abs(offset - INJECTED) <= uncertainty < 0.01
 
 
 def test_the_ticks_and_hits_carry_the_daemons_shifted_time(daemon, session) -> None:

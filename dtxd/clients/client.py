@@ -23,6 +23,7 @@ TIMEOUT = 3.0  # s to wait for the daemon's reply
 SILENCE = 1.0  # s without a sample (the daemon publishes every tick, in every mode) before asking if it is there
 WATCHED = ("control", "event/hit", "error")  # the keys `watch` shows, a line each
 CLOCK_EXCHANGES = 8  # queries of a daemon's clock for its offset (the least delayed one counts)
+BUSY_WAIT = 0.05  # s before asking again a daemon that answered "busy" (it refills a query each 20 ms)
 
 
 class ClientError(RuntimeError):
@@ -78,9 +79,11 @@ def request(cfg: ZenohConfig, robot: str | None, key: str, doc: dict | None) -> 
 
 def clock_of(session: zenoh.Session, robot: str, exchanges: int = CLOCK_EXCHANGES) -> tuple[float, float] | None:
     """The daemon's clock minus this machine's, NTP-style over dtxd/<robot>/clock, and its uncertainty
-    (half the smallest round trip), in s; None when the daemon does not answer its clock."""
-    key, got = f"dtxd/{robot}/clock", []
-    for _ in range(exchanges):
+    (half the smallest round trip), in s; None when the daemon does not answer its clock.
+
+    A "busy" reply (the daemon's rate reached) is asked again after BUSY_WAIT, at most `exchanges` times."""
+    key, got, busy = f"dtxd/{robot}/clock", [], 0
+    while len(got) < exchanges:
         t0 = time.time()
         replies = session.get(key, timeout=TIMEOUT)
         try:
@@ -91,7 +94,11 @@ def clock_of(session: zenoh.Session, robot: str, exchanges: int = CLOCK_EXCHANGE
         for _ in replies:  # the end of the query
             pass
         if reply.ok is None:
-            break
+            busy += 1
+            if not _busy(reply.err) or busy > exchanges:
+                break
+            time.sleep(BUSY_WAIT)
+            continue
         try:
             got.append((t0, parse_clock(reply.ok.payload.to_bytes()), t1))
         except ValueError:
@@ -100,6 +107,14 @@ def clock_of(session: zenoh.Session, robot: str, exchanges: int = CLOCK_EXCHANGE
         return None
     ours_minus_theirs, uncertainty = clock_offset(got)
     return -ours_minus_theirs, uncertainty
+
+
+def _busy(err: zenoh.ReplyError | None) -> bool:
+    """Whether an error reply is the daemon's "busy" (its rate reached), not a fault."""
+    try:
+        return err is not None and str(json.loads(err.payload.to_bytes()).get("error", "")).startswith("busy")
+    except (ValueError, AttributeError):
+        return False
 
 
 def status_all(cfg: ZenohConfig) -> list[dict]:
