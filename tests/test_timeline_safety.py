@@ -94,6 +94,19 @@ def test_a_fast_arm_is_braked_before_its_soft_limit_and_a_slow_one_is_not() -> N
     np.testing.assert_allclose(s.filter(np.array([0.2, 0.1]), near, np.array([-1.0, 0.0])), [0.2, 0.1])
 
 
+def test_an_elbow_braked_far_from_its_limit_leaves_the_shoulder_unpowered() -> None:
+    # The elbow as at tick 31 of a lockstep Constant run (seed 0): bouncing off the drum head at
+    # -4.78 rad/s, 1.6 rad from its lower limit, and braked. The shoulder here swings at -3.2 rad/s
+    # (above whip_speed) but could stop inside its own limits: in real time, full torque on both
+    # swung the stick back onto the head.
+    s = Safety(SafetyConfig())
+    velocity = np.array([-3.2, -4.78])
+    np.testing.assert_allclose(s.filter(np.array([0.1, 0.1]), np.array([0.2, 0.095]), velocity), [0.0, 0.3])
+    # Within whip_reach (0.6 rad) of that limit the shoulder is braked as well.
+    np.testing.assert_allclose(s.filter(np.array([0.1, 0.1]), np.array([0.2, -0.95]), velocity), [0.3, 0.3])
+    assert s.braked == 2
+
+
 def test_near_a_soft_limit_a_swing_whose_velocity_reads_slow_is_braked_from_how_far_it_moved() -> None:
     # Ticks 4764-4765 of a lockstep Random run (seed 0) that went 0.37 rad past the shoulder's
     # limit: the shoulder moved 0.2 rad in a period (-2.9 rad/s), the link's swing read -0.08 rad/s.

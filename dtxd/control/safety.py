@@ -31,6 +31,7 @@ class SafetyConfig:
     brake: bool = True  # the velocity-aware brake; collection turns it off to babble as the paper does
     brake_zone: float = 0.3  # rad inside a soft limit: no torque towards it, and the angle moved also brakes
     whip_speed: float = 3.0  # rad/s: while one joint brakes, the others are braked above this speed
+    whip_reach: float = 0.6  # rad: ... while that joint is this near the limit it heads for
     period: float = 1.0 / 15.0  # s, the control period
     safe_torque: float = 0.0  # N m held in safe mode (stale sensors)
     # rad: the joints' physical range, wider than the soft limits: the hard stops (the twin's are
@@ -185,8 +186,12 @@ class Safety:
             # A joint heading for its limit gets full torque away from it. The others are braked
             # when fast (a swinging elbow drags the shoulder past its limit against the shoulder's
             # full torque), else left unpowered: the links make slow velocity readings swing in
-            # sign, and braking on them would shake the arm towards its limits.
-            whip = np.where(np.abs(omega) > c.whip_speed, -np.sign(omega), 0.0)
+            # sign, and braking on them would shake the arm towards its limits. Only near that
+            # limit: an elbow bouncing off the drum head is braked 1.6 rad from its own, and full
+            # torque on the shoulder too swung the stick back onto the head.
+            room = np.where(toward > 0, hi - angle, angle - lo)
+            whipped = np.any((toward != 0) & (room < c.whip_reach))
+            whip = np.where(whipped & (np.abs(omega) > c.whip_speed), -np.sign(omega), 0.0)
             out = np.where(toward != 0, -toward, whip) * c.torque_limit
             self.braked += 1
         # Near a limit no torque towards it: from rest, the motor side covers 0.26 rad in one period

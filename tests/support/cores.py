@@ -1,11 +1,12 @@
 """How the xdist workers share the cores: the tests that keep a clock first, those that only compute after.
 
 Most of the suite waits on the 15 Hz clock of a twin: a worker that runs such a test holds one
-of as many slots as there are cores, and a test marked `cores(n)` (n daemons at once: a fleet)
-holds n. A test marked `batch` (lockstep runs, training, fuzzing:
-it keeps no clock and bounds no time) holds none and runs under SCHED_IDLE, so a worker beyond
-the cores fills the time the real-time tests spend waiting, and yields the CPU whenever they
-need it. `computing()` does the same for a block inside a real-time test.
+of `slots()` slots, half as many again as there are cores (a real-time test keeps about half a
+core busy), and a test marked `cores(n)` (n daemons at once: a fleet) holds n. A test marked
+`batch` (lockstep runs, training, fuzzing: it keeps no clock and bounds no time) holds none and
+runs under SCHED_IDLE, so a worker beyond the slots fills the time the real-time tests spend
+waiting, and yields the CPU whenever they need it. `computing()` does the same for a block
+inside a real-time test.
 
 SCHED_IDLE yields the CPU, not the rest of the machine: beside one idle-policy worker the two
 arms of the fleet test rebound onto the head after a strike several times a play (a memory-bound
@@ -14,8 +15,8 @@ numpy loop under SCHED_IDLE did the same), against a few notes in a hundred with
 shared, and `quiet()` takes it alone, behind a turnstile that stops new batch tests meanwhile.
 
 Leaving SCHED_IDLE needs root (CAP_SYS_NICE) or an RLIMIT_NICE that allows it; without root no
-test is put there and the suite runs one worker a core (`workers`), as fairly shared cores keep
-the ticks of two real-time tests but not of three.
+test is put there and the suite runs one worker a core (`workers`): beside a fairly shared
+batch test a third real-time test would lose ticks.
 """
 
 from __future__ import annotations
@@ -34,10 +35,16 @@ _held: list[int] = []  # the file descriptors of the slots this worker holds
 _quiet = False  # this worker is inside quiet(): its own computing() must not wait for it
 
 
-def workers() -> int:
-    """xdist's worker count for `-n auto`: one a core, and one more for the batch tests where they can idle."""
+def slots() -> int:
+    """How many tests keep a clock at once: one and a half a core where batch tests can idle
+    beneath them (a real-time test mostly waits on its clock), else one a core."""
     cores = os.cpu_count() or 1
-    return cores + 1 if CAN_IDLE else cores
+    return cores + cores // 2 if CAN_IDLE else cores
+
+
+def workers() -> int:
+    """xdist's worker count for `-n auto`: one a slot, and one more for the batch tests where they can idle."""
+    return slots() + 1 if CAN_IDLE else slots()
 
 
 def configure(folder: Path) -> None:
@@ -64,7 +71,7 @@ def _schedule(batch: bool) -> None:
 def _free_slot() -> int | None:
     """The locked descriptor of a slot no worker holds, or None if all are held."""
     assert _slots is not None
-    for i in range(os.cpu_count() or 1):
+    for i in range(slots()):
         fd = os.open(_slots / f"slot{i}", os.O_CREAT | os.O_RDWR)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -86,7 +93,7 @@ def hold_slots(n: int = 1) -> None:
     if _slots is None or len(_held) == n:
         return
     release_slots(batch=False)
-    n = min(n, os.cpu_count() or 1)
+    n = min(n, slots())
     with open(_slots / "gather", "w") as gather:
         if n > 1:
             fcntl.flock(gather, fcntl.LOCK_EX)  # released when the file closes
