@@ -41,7 +41,7 @@ def fleet(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.cores(2)  # two daemons and a router, each on the 15 Hz clock
+@pytest.mark.cores(3)  # two daemons on the 15 Hz clock, a router, the player: on 2 cores every slot
 def test_two_arms_play_one_score_in_time_over_a_router(fleet, tmp_path: Path) -> None:
     rows = {r["robot"]: r for r in status_all(fleet.zenoh)}  # `dtxd status --all` sees arm2's clock 0.3 s ahead
     assert all("offset" in r for r in rows.values()), rows

@@ -234,6 +234,7 @@ def _f1(ticks: list[tuple[int, float]], hits: list[tuple[int, float]], times: li
 
 
 @pytest.mark.slow
+@pytest.mark.cores(2)  # the daemon and `dtxd play`: at most one real-time test beside them
 def test_play_lands_as_the_same_targets_sent_with_dtxd_target(daemon, cli: Path, tmp_path: Path) -> None:
     notes = [(4 * k + (2 if k % 2 else 0), 36, 70) for k in range(7)]  # 7 notes, 3 s and 1 s apart: 12 s
     path = _midi(tmp_path / "one.mid", {"drums": notes})

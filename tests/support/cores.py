@@ -2,7 +2,8 @@
 
 Most of the suite waits on the 15 Hz clock of a twin: a worker that runs such a test holds one
 of `slots()` slots, half as many again as there are cores (a real-time test keeps about half a
-core busy), and a test marked `cores(n)` (n daemons at once: a fleet) holds n. A test marked
+core busy), and a test marked `cores(n)` holds n: n daemons at once, or a play whose timing is
+under test, which a third real-time test beside it would disturb. A test marked
 `batch` (lockstep runs, training, fuzzing: it keeps no clock and bounds no time) holds none and
 runs under SCHED_IDLE, so a worker beyond the slots fills the time the real-time tests spend
 waiting, and yields the CPU whenever they need it. `computing()` does the same for a block
