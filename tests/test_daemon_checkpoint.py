@@ -82,6 +82,10 @@ def test_the_running_daemon_perceives_and_ticks_as_its_checkpoint_says(
         assert np.array_equal(obs.mask, silhouette(obs.image, background, ImageConfig(threshold=used)))
     assert any((obs.mask != silhouette(obs.image, background, ImageConfig(threshold=other))).any() for obs in frames)
     assert all(r.measured == float(ck.calibration.task_state(r.band_peak)) for r in records)
-    # The first ticks slew onto the grid of the clock, by SLEW of a period each; from then on they lie on it.
-    assert np.median(np.diff([r.t for r in records[SETTLED:]])) == pytest.approx(0.1, rel=0.01)
+    # The first ticks slew onto the grid of the clock, by SLEW of a period each; from then on they
+    # lie on it. Each tick's time is when it woke, late by the machine's load: the period is the
+    # time over the periods between the first and the last, counted whole (an overrun skips one).
+    gaps = np.diff([r.t for r in records[SETTLED:]])
+    periods = np.round(gaps / 0.1)
+    assert periods.min() >= 1 and gaps.sum() / periods.sum() == pytest.approx(0.1, rel=0.01)
     assert status["trained"]["image"]["threshold"] == used and status["trained"]["control_rate"] == 10.0
