@@ -108,9 +108,10 @@ def _collect(zcfg: ZenohConfig, key: str, until: Callable[[list[dict]], bool], s
 def test_a_full_schedule_refuses_whole_batches_and_the_control_task_goes_on(daemon) -> None:
     zcfg = daemon.cfg.zenoh
     with zenoh.open(session_config(zcfg, client=True)) as s:
-        for batch in range(MAX_PENDING // 64):
-            s.put("dtxd/sim/cmd/target", _hits(100.0 + 7 * batch, 64))
-        wait_for(lambda: daemon.status()["pending_targets"] >= (MAX_PENDING // 64) * 64, 20)
+        for batch in range(MAX_PENDING // 64):  # BLOCK: under load Zenoh may drop a burst of puts
+            s.put("dtxd/sim/cmd/target", _hits(100.0 + 7 * batch, 64), congestion_control=zenoh.CongestionControl.BLOCK)
+        full = (MAX_PENDING // 64) * 64
+        assert wait_for(lambda: daemon.status()["pending_targets"] >= full, 20), daemon.status()["pending_targets"]
         pending = daemon.status()["pending_targets"]
         replies = list(s.get("dtxd/sim/cmd/target", payload=_hits(50.0, 64), timeout=3.0))
     assert len(replies) == 1 and replies[0].err is not None
