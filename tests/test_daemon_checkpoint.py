@@ -73,7 +73,7 @@ def test_the_running_daemon_perceives_and_ticks_as_its_checkpoint_says(
     with running_in_thread(Daemon(cfg, sim=True, seed=1, override_checkpoint=override)) as daemon:
         daemon.task.listeners.append(lambda rec, obs: seen.append(obs))
         daemon.tick_listeners.append(records.append)
-        assert wait_for(lambda: images() >= 10 and len(records) >= SETTLED + 10, 30)  # a second at 10 Hz, settled
+        assert wait_for(lambda: images() >= 10 and len(records) >= SETTLED + 30, 30)  # 3 s at 10 Hz, settled
         background, status = daemon.devices.background, daemon.status()
     frames = [obs for obs in seen if obs is not None and obs.image is not None]
     assert len(frames) >= 10
@@ -83,8 +83,9 @@ def test_the_running_daemon_perceives_and_ticks_as_its_checkpoint_says(
     assert any((obs.mask != silhouette(obs.image, background, ImageConfig(threshold=other))).any() for obs in frames)
     assert all(r.measured == float(ck.calibration.task_state(r.band_peak)) for r in records)
     # The first ticks slew onto the grid of the clock, by SLEW of a period each; from then on they
-    # lie on it. Each tick's time is when it woke, late by the machine's load: the period is the
-    # time over the periods between the first and the last, counted whole (an overrun skips one).
+    # lie on it. Each tick's time is when it woke, up to tens of ms late under the suite's load: the
+    # period is the time over the 30 periods between the first and the last, counted whole (an
+    # overrun skips one).
     gaps = np.diff([r.t for r in records[SETTLED:]])
     periods = np.round(gaps / 0.1)
     assert periods.min() >= 1 and gaps.sum() / periods.sum() == pytest.approx(0.1, rel=0.01)
