@@ -52,8 +52,7 @@ class SoundConfig:
     v_ref: float | None = None  # band peak that reads as o = 1
     # s a lockstep run's window ends before the tick: the real-time path hears the drum this much
     # later than the world strikes it (the twin rig's physics chunks, the mic's ADC slots,
-    # PortAudio). Measured on the twins: a strike reaches the onset tick 61 ms later in real time
-    # against 45 ms in lockstep, 60 ms with this delay (README "Data collection").
+    # PortAudio); the measurement behind the value is in docs/dataset.md.
     lockstep_delay: float = 0.015
 
     def __post_init__(self) -> None:
