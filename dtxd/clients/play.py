@@ -241,6 +241,18 @@ def plan(arm: Arm, all_strikes: list[Strike], seconds: float, loop: bool) -> Pla
     return Plan(arm, kept, again, refused)
 
 
+def timed(p: Plan, start: float, seconds: float, loop: bool) -> Iterator[tuple[float, Strike]]:
+    """Each strike of the plan with its time from `start`: the first round's, then with --loop each
+    later round's, `seconds` (the score's length) apart, for as long as it is asked."""
+    rounds = 0
+    while True:
+        for s in p.first if rounds == 0 else p.again:
+            yield start + rounds * seconds + s.time, s
+        rounds += 1
+        if not loop or not p.again:
+            return
+
+
 # -- the robots --------------------------------------------------------------------------
 def sender_id() -> str:
     """`play-<host>-<pid>`, in the characters a sender id may hold."""
@@ -317,21 +329,12 @@ class Track:
 
     def __init__(self, p: Plan, start: float, seconds: float, loop: bool) -> None:
         self.plan, self.arm = p, p.arm
-        self._hits = self._stream(start, seconds, loop)
+        self._hits = timed(p, start, seconds, loop)
         self._next = next(self._hits, None)
         self.sent: list[Sent] = []
         self.other = 0  # hits heard that match no strike sent (another client's, the pattern's, a miss)
         self._events: collections.deque[float] = collections.deque(maxlen=4096)  # from the Zenoh thread
         self._unmatched = 0  # index into sent: the first not landed that a hit could still match
-
-    def _stream(self, start: float, seconds: float, loop: bool) -> Iterator[tuple[float, Strike]]:
-        rounds = 0
-        while True:
-            for s in self.plan.first if rounds == 0 else self.plan.again:
-                yield start + rounds * seconds + s.time, s
-            rounds += 1
-            if not loop or not self.plan.again:
-                return
 
     @property
     def done(self) -> bool:

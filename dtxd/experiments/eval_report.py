@@ -41,12 +41,14 @@ def plots(rows: list[dict], results: list[dict], out: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(9, 4))
     names = list(dict.fromkeys(r["controller"] for r in rows))
-    width = 0.4
-    for k, gen in enumerate(TARGETS):
+    gens = list(dict.fromkeys(r["targets"] for r in rows))  # constant, random, then any scores
+    width = 0.8 / max(1, len(gens))
+    for k, gen in enumerate(gens):
         found = [next((r for r in rows if r["controller"] == n and r["targets"] == gen), None) for n in names]
         vals = [r["score"] if r else np.nan for r in found]
         spread = [r["score_std"] if r else 0.0 for r in found]
-        bars = ax.bar(np.arange(len(names)) + (k - 0.5) * width, vals, width, yerr=spread, capsize=2, label=gen)
+        where = np.arange(len(names)) + (k - (len(gens) - 1) / 2) * width
+        bars = ax.bar(where, vals, width, yerr=spread, capsize=2, label=gen.rsplit("/", 1)[-1])
         ax.bar_label(bars, fmt="%.3f", fontsize=7)
     ax.set_xticks(np.arange(len(names)), names)
     ax.set_ylabel("average L_o^control, mean and std over seeds (lower is better)")

@@ -1,7 +1,8 @@
 """`dtxd eval`: the paper's experiments on the twin, through the one control task.
 
 Each controller runs for the same time with the same world seed and target sequence, under
-Constant (o = 1 every 2 s) and Random (10 % of steps, U[0, 2]) targets, for each seed. Two
+Constant (o = 1 every 2 s) and Random (10 % of steps, U[0, 2]) targets, or a MIDI score's notes
+(`score:FILE.mid[:PART]`, lockstep: `dtxd.experiments.score_targets`), for each seed. Two
 clocks: lockstep (`--lockstep`: the task drives the MuJoCo world directly, deterministic per
 seed, as fast as the machine allows) or real time (the daemon on the twins, through the
 drivers; the final check). The controllers: the silent arm and Type 0 (baselines), the six
@@ -30,7 +31,7 @@ from dtxd.control.build import Policy, build_task, dtxnet_policy, world_robot
 from dtxd.control.controllers import Babbling, Silent
 from dtxd.control.robot import Observation, WorldRobot
 from dtxd.control.task import Controller, LockstepClock, TickRecord
-from dtxd.control.timeline import make_pattern
+from dtxd.control.timeline import Pattern, make_pattern
 from dtxd.control.trained import Trained, trained_settings
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
@@ -39,6 +40,7 @@ from dtxd.dtxnet.model import TYPES
 from dtxd.experiments.eval_report import STRIP_FOR, plots, table
 from dtxd.experiments.metrics import score
 from dtxd.experiments.oracle import OracleConfig, OraclePolicy
+from dtxd.experiments.score_targets import ScorePattern, is_score, parse_spec, score_targets
 from dtxd.perception.task import SoundCalibration
 from dtxd.versions import versions
 from dtxd.view.recording import rrd_path
@@ -93,11 +95,21 @@ def _policy(cfg: Config, name: str, seed: int, checkpoint, robot: WorldRobot, tr
     return Policy(_baseline(name, cfg, seed), trained)
 
 
-def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun=None, vary=False):
+def target_pattern(cfg: Config, targets: str, rate: float, seed: int, volume: str | None = None) -> Pattern:
+    """The generator of a run's targets: constant, random, or a score's (velocity to o by `volume`, LOW:HIGH)."""
+    if is_score(targets):
+        return ScorePattern(score_targets(targets, rate, cfg.control.T_control, seed, volume))
+    return make_pattern(targets, rate, seed)
+
+
+def run_lockstep(
+    cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun=None, vary=False, volume=None
+):
     """The tick records of one run on the world in lockstep; camera frames into `frames` for the strips.
 
     With `rerun` (a path) the run is also written there as an .rrd recording. With `vary` the
-    world is the seed's varied twin (`sim.vary`), else the nominal one.
+    world is the seed's varied twin (`sim.vary`), else the nominal one. `volume` (LOW:HIGH) maps
+    a score's velocities to o, as `dtxd play --volume` does.
     """
     from sim.vary import twin
     from sim.world import World
@@ -109,7 +121,8 @@ def run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle,
     robot = world_robot(cfg, world, trained)
     policy = _policy(cfg, name, seed, checkpoint, robot, trained, oracle)
     robot.render = policy.controller.needs_image or frames is not None or rerun is not None
-    task = build_task(cfg, robot, LockstepClock(), policy, pattern=make_pattern(targets, trained.rate, seed))
+    pattern = target_pattern(cfg, targets, trained.rate, seed, volume)
+    task = build_task(cfg, robot, LockstepClock(), policy, pattern=pattern)
     records: list[TickRecord] = []
 
     def on_tick(rec: TickRecord, obs: Observation | None) -> None:
@@ -134,6 +147,8 @@ def run_realtime(cfg, name, targets, seconds, seed, models, frames, rerun=None):
     """The tick records of one run of the daemon on the twins in real time (and its .rrd, with `rerun`)."""
     if name == "oracle":
         raise ValueError("the oracle plans on the world itself: run it with --lockstep")
+    if is_score(targets):
+        raise ValueError(f"{targets}: score targets run with --lockstep (in real time: dtxd play on dtxd --sim)")
     cfg = dataclasses.replace(
         cfg, daemon=dataclasses.replace(cfg.daemon, model=str(_model(models, name, cfg)), pattern=targets)
     )
@@ -175,9 +190,14 @@ def _recording(path: Path | None, name: str, targets: str, seed: int, cfg: Confi
     return RunRecording(path, f"{name} under {targets} targets, seed {seed}", cfg.view, wait=wait)
 
 
+def target_label(targets: str) -> str:
+    """A target generation's name in file names: constant, random, or score-<file stem>[-<part>]."""
+    return parse_spec(targets).label if is_score(targets) else targets
+
+
 def rerun_name(name: str, targets: str, seed: int) -> str:
     """The file name (without .rrd) of one run's recording."""
-    return f"{name}-{targets}-seed{seed}"
+    return f"{name}-{target_label(targets)}-seed{seed}"
 
 
 def tick_series(running: list[TickRecord]) -> dict[str, np.ndarray]:
@@ -204,12 +224,13 @@ def calibration_for(cfg: Config, models: Path, name: str) -> SoundCalibration:
 
 
 def run_one(
-    cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, rerun=None, vary=False, film=False
+    cfg, name, targets, seconds, seed, models, oracle, lockstep: bool, rerun=None, vary=False, volume=None, film=False
 ) -> dict:
     """One controller under one target generation and seed: its scores, per-tick series and, if `film`, frames.
 
     With `rerun` (a path) the run is also written there as an .rrd recording; with `vary` it runs
-    on the seed's varied twin (lockstep only), whose drawn parameters its record keeps.
+    on the seed's varied twin (lockstep only), whose drawn parameters its record keeps. `volume`
+    maps a score's velocities to o (LOW:HIGH; play's default without it).
     """
     from sim.vary import drawn, twin
 
@@ -217,7 +238,9 @@ def run_one(
     cfg = _setup(cfg, name)
     if lockstep:
         calibration = calibration_for(cfg, models, name)
-        records = run_lockstep(cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun, vary)
+        records = run_lockstep(
+            cfg, name, targets, seconds, seed, models, calibration, oracle, frames, rerun, vary, volume
+        )
     else:
         records = run_realtime(cfg, name, targets, seconds, seed, models, frames, rerun)
     running = [r for r in records if r.mode == "run"]
@@ -236,6 +259,7 @@ def run_one(
         "planner": dataclasses.asdict(cfg.planner) if model else None,
         "trained_on_steps": sum(d["steps"] for d in Checkpoint(model).data["datasets"]) if model else None,
         "world": drawn(twin(seed, vary)) if vary else None,  # the varied twin's parameters; None: the nominal twin
+        "score_targets": _score_summary(cfg, targets, rate, seed, volume),  # None unless a score's
         "ticks": len(running),
         "overruns": records[-1].overruns if records else 0,
         "latency_ms_p50": float(np.median(compute)),
@@ -244,6 +268,13 @@ def run_one(
         "series": series,
         "_frames": frames or [],
     }
+
+
+def _score_summary(cfg: Config, targets: str, rate: float, seed: int, volume: str | None) -> dict | None:
+    """A score run's file, part, strikes kept and dropped, and the seed's offset into it; None otherwise."""
+    if not is_score(targets):
+        return None
+    return score_targets(targets, rate, cfg.control.T_control, seed, volume).summary()
 
 
 def _timed(args: tuple, film: bool, threads: int) -> dict:
@@ -331,6 +362,7 @@ def evaluate(
     jobs: int = 1,
     rerun: str | None = None,
     vary: bool = False,
+    volume: str | None = None,
 ) -> list[dict]:
     """Every controller under every target generation and seed; writes the table, JSON and plots.
 
@@ -338,6 +370,7 @@ def evaluate(
     run does not depend on the machine's load, so its numbers are the same either way. With
     `rerun` each run is also recorded as an .rrd: into that folder ('': out/rerun/), or into
     that file when there is one run. With `vary` each seed runs on its varied twin (`sim.vary`).
+    `volume` (LOW:HIGH) maps the velocities of score targets to o, as `dtxd play --volume`.
     """
     if not 0 < minutes < math.inf:  # also refuses nan: -1 or 0 minutes would make no run to score
         raise ValueError(f"--minutes must be a positive number of minutes, got {minutes}")
@@ -345,6 +378,11 @@ def evaluate(
         raise ValueError(f"--jobs must be 1 in real time (runs would load each other) and >= 1, got {jobs}")
     if vary and not lockstep:
         raise ValueError("--vary varies the lockstep twin: run it with --lockstep (the daemon's twins are nominal)")
+    scores = [g for g in targets if is_score(g)]
+    if scores and not lockstep:
+        raise ValueError(f"{scores[0]}: score targets run with --lockstep (in real time: dtxd play on dtxd --sim)")
+    for g in scores:  # a file or part that cannot be played is named before any run
+        score_targets(g, cfg.collect.rate, cfg.control.T_control, seeds[0], volume)
     out.mkdir(parents=True, exist_ok=True)
     oracle = oracle or OracleConfig(seed=seeds[0])
     if "oracle" in controllers:
@@ -355,7 +393,7 @@ def evaluate(
     runs = [(c, g, s) for g in targets for c in controllers for s in seeds]
     rrds = _rerun_paths(rerun, out, runs)
     todo = [
-        (cfg, c, g, minutes * 60.0, s, models, dataclasses.replace(oracle, seed=s), lockstep, rrd, vary)
+        (cfg, c, g, minutes * 60.0, s, models, dataclasses.replace(oracle, seed=s), lockstep, rrd, vary, volume)
         for (c, g, s), rrd in zip(runs, rrds, strict=True)
     ]
     films = [(c, g) in STRIP_FOR and s == seeds[0] for c, g, s in runs]  # the strips show the first seed only
@@ -371,6 +409,7 @@ def evaluate(
         "minutes": minutes,
         "clock": "lockstep" if lockstep else "real time",
         "vary": vary,  # each run's drawn twin is in its "world"
+        "volume": volume,  # a score's velocities to o, LOW:HIGH (None: play's default)
         "wall_s": time.monotonic() - started,
         "jobs": jobs,
         "wall_s_by_controller": {c: sum(r["wall_s"] for r in results if r["controller"] == c) for c in controllers},
