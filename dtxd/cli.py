@@ -70,7 +70,12 @@ def _parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="the paper's experiments on the twin: controllers x target generations")
     ev.add_argument("--controllers", default="all", help="comma list of silent,type0,1-,...,3+,oracle or all")
-    ev.add_argument("--targets", default="constant,random", help="comma list of constant,random")
+    ev.add_argument(
+        "--targets",
+        default="constant,random",
+        help="comma list of constant, random and score:FILE.mid[:PART] (a MIDI score, PART as play's --part KEY)",
+    )
+    ev.add_argument("--volume", metavar="LOW:HIGH", help="o of velocities 1 and 127 for score targets (0.4:1.6)")
     ev.add_argument("--minutes", type=float, default=1.0, help="control time per run (default 1)")
     ev.add_argument("--seed", type=int, default=0, help="first world and target seed, the same for every controller")
     ev.add_argument("--seeds", type=int, default=1, help="seeds per run: seed, seed + 1, ... (default 1)")
@@ -400,12 +405,14 @@ def _eval(args: argparse.Namespace) -> int:
     from dtxd import assets
     from dtxd.experiments.eval_report import TARGETS
     from dtxd.experiments.evaluate import CONTROLLERS, evaluate
+    from dtxd.experiments.score_targets import is_score
 
     controllers = list(CONTROLLERS) if args.controllers == "all" else args.controllers.split(",")
     if args.controllers == "all" and not args.lockstep:
         controllers.remove("oracle")  # it plans on the world itself: lockstep only
     targets = args.targets.split(",")
-    bad = [c for c in controllers if c not in CONTROLLERS] + [t for t in targets if t not in TARGETS]
+    bad = [c for c in controllers if c not in CONTROLLERS]
+    bad += [t for t in targets if t not in TARGETS and not is_score(t)]
     if bad:
         raise ValueError(f"unknown controller or target generation: {', '.join(bad)}")
     if args.seeds < 1:
@@ -430,6 +437,7 @@ def _eval(args: argparse.Namespace) -> int:
         jobs,
         args.rerun,
         args.vary,
+        args.volume,
     )
     print((args.out / "results.md").read_text())
     return 0
