@@ -37,12 +37,17 @@ BENCHMARKS = (
 )
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
+def _parser(add_help: bool = True) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__, add_help=add_help)
     p.add_argument("names", nargs="*", help=f"some of {', '.join(BENCHMARKS)} (default: all)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results.json"))
     p.add_argument("--quick", action="store_true", help="smoke run: a few iterations, figures rough")
-    named, _ = p.parse_known_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
+    named, _ = _parser(add_help=False).parse_known_args(argv)  # the names first: their options, then --help
     unknown = sorted(set(named.names) - set(BENCHMARKS))
     if unknown:
         p.error(f"unknown benchmark(s) {', '.join(unknown)}; known: {', '.join(BENCHMARKS)}")

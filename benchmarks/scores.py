@@ -45,15 +45,15 @@ RATE = 15.0  # Hz: the shipped models' control rate, for a score's length in tic
 
 def add_arguments(p: argparse._ActionsContainer) -> None:
     """The benchmark's own options on the runner's command line (`./dev bench scores ...`)."""
-    p.add_argument("--seed", type=int, default=0, help="scores: the first seed (default 0)")
-    p.add_argument("--seeds", type=int, default=1, help="scores: seeds per score, seed, seed + 1, ... (default 1)")
-    p.add_argument("--minutes", type=float, help="scores: control time per run (default: each score's length)")
-    p.add_argument("--scores", help="scores: comma list of score names of docs/scores/ (default: all)")
-    p.add_argument("--controllers", help=f"scores: comma list (default {','.join(CONTROLLERS)})")
-    p.add_argument("--jobs", type=int, default=1, help="scores: lockstep runs side by side (default 1)")
-    p.add_argument("--volume", metavar="LOW:HIGH", help="scores: o of velocities 1 and 127 (play's 0.4:1.6)")
-    p.add_argument("--oracle-samples", type=int, default=OracleConfig().samples, help="scores: rollouts a tick")
-    p.add_argument("--report", type=Path, help=f"scores: folder of the table and plots (default {REPORT})")
+    p.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per score, seed, seed + 1, ... (default 1)")
+    p.add_argument("--minutes", type=float, help="control time per run (default: each score's length)")
+    p.add_argument("--scores", help="comma list of score names of docs/scores/ (default: all)")
+    p.add_argument("--controllers", help=f"comma list (default {','.join(CONTROLLERS)})")
+    p.add_argument("--jobs", type=int, default=1, help="lockstep runs side by side (default 1)")
+    p.add_argument("--volume", metavar="LOW:HIGH", help="o of velocities 1 and 127 (play's 0.4:1.6)")
+    p.add_argument("--oracle-samples", type=int, default=OracleConfig().samples, help="rollouts a tick")
+    p.add_argument("--report", type=Path, help=f"folder of the table and plots (default {REPORT})")
 
 
 def options(args: argparse.Namespace) -> dict:
@@ -155,10 +155,10 @@ def run(
 
 
 def _minutes(path: Path, minutes: float | None) -> float:
-    """A run's minutes: as asked, else the score's lead and length (each strike once)."""
+    """A run's minutes: as asked, else the score's lead and length (each strike once, wherever the seed begins)."""
     if minutes is not None:
         return minutes
-    return (LEAD + read_score(path).seconds + 1.0 / RATE) / 60.0
+    return (LEAD + read_score(path).seconds) / 60.0
 
 
 def _row(path: Path, rows: list[dict], results: list[dict], wall: float) -> dict:

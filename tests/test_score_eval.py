@@ -189,6 +189,18 @@ def test_the_suite_holds_six_scores_of_30_to_60_s_that_its_script_writes_again(t
     assert {n.track_name for n in read_score(SUITE / "wadaiko.mid").notes} == {"don", "ka"}
 
 
+def test_the_bench_asks_each_strike_of_a_score_once_by_default() -> None:
+    from benchmarks.scores import _minutes
+
+    for name in ("rock", "wadaiko"):
+        path = SUITE / f"{name}.mid"
+        ticks = round(60 * _minutes(path, None) * RATE)  # as the eval counts its ticks
+        for seed in range(4):
+            st = score_targets(f"score:{path}", RATE, 8, seed)
+            steps = [round(t * RATE) for t, _ in st.hits(ticks / RATE + 1.0)]
+            assert sum(k < ticks for k in steps) == st.summary()["strikes"], (name, seed)
+
+
 @pytest.mark.slow
 @pytest.mark.batch
 def test_the_score_bench_runs_every_controller_on_a_tiny_setting(tmp_path: Path) -> None:
