@@ -3,9 +3,10 @@
 The driver owns the bus from one thread (dynamixel-sdk busy-waits and its port lock is a plain
 flag) and the port against other processes (an exclusive flock, as pyserial's `exclusive=True`
 takes it). Each control cycle is one SYNC_READ of Torque Enable .. Present Position for all
-servos and one GroupSyncWrite of Goal Current. Torque is only ever turned off on servos that
-this driver turned on. The register map is `drivers.xm430_table`, the retried transactions
-`drivers.xm430_bus`, the locked port and `scan` `drivers.xm430_port`.
+servos and one GroupSyncWrite of Goal Current; once a second a SYNC_READ of input voltage and
+temperature follows a write (`drivers.xm430_health`, the servos' health). Torque is only ever
+turned off on servos that this driver turned on. The register map is `drivers.xm430_table`, the
+retried transactions `drivers.xm430_bus`, the locked port and `scan` `drivers.xm430_port`.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -32,15 +34,18 @@ from drivers.base import (
     State,
 )
 from drivers.xm430_bus import XM430Bus
+from drivers.xm430_health import POLL_PERIOD, Health, Limits
 from drivers.xm430_table import (
     ADDR_BUS_WATCHDOG,
     ADDR_GOAL_CURRENT,
     ADDR_OPERATING_MODE,
     ADDR_RETURN_DELAY,
+    ADDR_TEMPERATURE_LIMIT,
     ADDR_TORQUE_ENABLE,
     MODE_CURRENT,
     MODEL_XM430_W210,
     OFFSET_CURRENT,
+    OFFSET_HARDWARE_ERROR,
     OFFSET_POSITION,
     OFFSET_TICK,
     OFFSET_TORQUE,
@@ -118,6 +123,10 @@ class XM430Driver(Driver):
         self._watchdog_armed = False  # set by the first command after activation
         self.torque_losses = 0  # reads that found an armed servo with Torque Enable 0
         self.fault_stops = 0  # torque-offs tried at once after a port fault (they fail when it is unplugged)
+        self.health = Health(config.ids, self.name)  # temperature, input voltage, hardware errors
+        self.poll_period = POLL_PERIOD  # s between health polls (inf: none after the one at configure)
+        self._polled_at = math.inf  # host monotonic s of the last health poll tried (inf: none yet)
+        self._poll_queued = False
 
     @property
     def retried(self) -> int:
@@ -169,7 +178,13 @@ class XM430Driver(Driver):
                 " (try `dtxd scan`)"
             )
         for dxl_id in cfg.ids:
-            self._bus.check_hardware(dxl_id)
+            self.health.set_limits(dxl_id, Limits.parse(self._bus.read_block(dxl_id, ADDR_TEMPERATURE_LIMIT, 5)))
+        self._poll_health()  # before the check: a servo that stopped itself shows why (85 C) in the status
+        try:
+            for dxl_id in cfg.ids:
+                self._bus.check_hardware(dxl_id)
+        finally:
+            self.health.hardware(self._bus.hardware_status)
 
     def _on_activate(self) -> None:
         self._on_bus(self._activate)
@@ -234,8 +249,14 @@ class XM430Driver(Driver):
         return self._on_bus(self._read_and_emit)
 
     def write(self, torque: np.ndarray | tuple[float, ...]) -> np.ndarray:
-        """Clamp, convert and sync-write the torques (N m); returns the goal currents sent."""
-        return self._on_bus(lambda: self._send(torque))
+        """Clamp, convert and sync-write the torques (N m); returns the goal currents sent.
+
+        Once every `poll_period` it then queues the health poll on the bus thread, without
+        waiting for it: it runs while the caller computes its next command.
+        """
+        goal = self._on_bus(lambda: self._send(torque))
+        self._queue_poll()
+        return goal
 
     async def aread(self) -> JointReading:
         """`read` without blocking the event loop."""
@@ -243,7 +264,45 @@ class XM430Driver(Driver):
 
     async def awrite(self, torque: np.ndarray | tuple[float, ...]) -> np.ndarray:
         """`write` without blocking the event loop."""
-        return await self._on_bus_async(lambda: self._send(torque))
+        goal = await self._on_bus_async(lambda: self._send(torque))
+        self._queue_poll()
+        return goal
+
+    # -- the servos' health ------------------------------------------------------------------
+    def poll_health(self) -> Health:
+        """Read every servo's input voltage and temperature now (blocks the caller); the health."""
+        self._on_bus(self._poll_health)
+        return self.health
+
+    def _poll_health(self) -> None:
+        self._polled_at = time.monotonic()
+        raw = self._bus.sync_read_health()
+        readings = {
+            i: (int.from_bytes(r[0:2], "little") / 10.0, r[2]) for i, r in zip(self.config.ids, raw, strict=True)
+        }
+        self.health.update(readings)
+        self.health.hardware(self._bus.hardware_status)  # an alert bit in a reply: its register was read
+
+    def _queue_poll(self) -> None:
+        """The health poll on the bus thread, behind the write, when it is due."""
+        pool = self._bus_thread
+        if self._poll_queued or pool is None or time.monotonic() < self._polled_at + self.poll_period:
+            return  # a failed poll waits its period too: it is not queued again every tick
+        self._poll_queued = True
+        try:
+            pool.submit(self._poll_in_background)
+        except RuntimeError:  # the pool shut down meanwhile (close)
+            self._poll_queued = False
+
+    def _poll_in_background(self) -> None:
+        """The poll, whose failure never fails the driver: the cycle's own reads find a bus fault."""
+        try:
+            if self.state is State.ACTIVE and self._bus.is_open:
+                self._poll_health()
+        except Exception as exc:  # a lost reply, a port gone: counted, and left to the cycle
+            self.health.failed(f"{type(exc).__name__}: {exc}")
+        finally:
+            self._poll_queued = False
 
     def _require_active(self) -> None:
         if self.state is not State.ACTIVE:
@@ -251,7 +310,7 @@ class XM430Driver(Driver):
 
     def _read_and_emit(self) -> JointReading:
         self._require_active()
-        raw = self._cycle_step(self._bus.sync_read_state)
+        raw = self._cycle_step(self._read_state)
         cfg = self.config
         off = [i for i, r in zip(cfg.ids, raw, strict=True) if i in self._armed and r[OFFSET_TORQUE] == 0]
         if off:
@@ -284,6 +343,19 @@ class XM430Driver(Driver):
         )
         self._emit(self._device_time(int(tick[0])), reading)
         return reading
+
+    def _read_state(self) -> list[bytes]:
+        """The cycle's sync read; each servo's Hardware Error Status in it goes to the health."""
+        status = self._bus.hardware_status
+        try:
+            raw = self._bus.sync_read_state()
+        except HardwareFault:  # an alert bit: the bus read the register to name the error
+            self.health.hardware(status)
+            raise
+        for dxl_id, r in zip(self.config.ids, raw, strict=True):
+            status[dxl_id] = r[OFFSET_HARDWARE_ERROR]
+        self.health.hardware(status)
+        return raw
 
     def _device_time(self, tick: int) -> float:
         """The first servo's Realtime Tick, unwrapped, in seconds."""

@@ -21,8 +21,10 @@ from drivers.xm430_port import ExclusivePortHandler, open_port
 from drivers.xm430_table import (
     ADDR_GOAL_CURRENT,
     ADDR_HARDWARE_ERROR,
+    ADDR_HEALTH,
     ADDR_STATE,
     ALERT_BIT,
+    HEALTH_LEN,
     PACKET_ERRORS,
     STATE_LEN,
     hardware_error_meaning,
@@ -46,6 +48,7 @@ class XM430Bus:
         self.retried = 0  # transactions that needed a retry
         self.comm_errors = 0  # transactions that failed after all retries
         self.port_errors = 0  # transactions that the port itself failed (PortError)
+        self.hardware_status: dict[int, int] = {}  # servo ID -> its Hardware Error Status, as last read
 
     @property
     def is_open(self) -> bool:
@@ -68,21 +71,34 @@ class XM430Bus:
     # -- the cycle -------------------------------------------------------------------------
     def sync_read_state(self) -> list[bytes]:
         """Every servo's Torque Enable .. Present Position block, in the order of `ids`."""
-        return self.transact("sync read", self._sync_read_once)
+        return self.transact("sync read", lambda: self._sync_read_once(ADDR_STATE, STATE_LEN))
 
-    def _sync_read_once(self) -> list[bytes]:
-        """One SYNC_READ; the status packets' error bytes are kept (GroupSyncRead drops them)."""
+    def sync_read_health(self) -> list[bytes]:
+        """Every servo's Present Input Voltage and Present Temperature (144..146), in the order of `ids`."""
+        return self.transact("health sync read", lambda: self._sync_read_once(ADDR_HEALTH, HEALTH_LEN, alert=False))
+
+    def _sync_read_once(self, addr: int, length: int, alert: bool = True) -> list[bytes]:
+        """One SYNC_READ; the status packets' error bytes are kept (GroupSyncRead drops them).
+
+        A reply's alert bit raises the servo's HardwareFault, or with `alert` False only reads
+        its Hardware Error Status into `hardware_status` (the health poll reports it, not raises it).
+        """
         ids = list(self.ids)
-        result = self._ph.syncReadTx(self._port, ADDR_STATE, STATE_LEN, ids, len(ids), False)
+        result = self._ph.syncReadTx(self._port, addr, length, ids, len(ids), False)
         if result != COMM_SUCCESS:
             return self._fail_comm(result, ids)
-        out = []
+        out, alerted = [], []
         for dxl_id in ids:
-            data, result, error = self._ph.readRx(self._port, dxl_id, STATE_LEN)
+            data, result, error = self._ph.readRx(self._port, dxl_id, length)
             if result != COMM_SUCCESS:
                 return self._fail_comm(result, [dxl_id])
+            if not alert and error & ALERT_BIT:
+                alerted.append(dxl_id)
+                error &= ~ALERT_BIT
             self._check_error_byte(dxl_id, error)
             out.append(bytes(data))
+        for dxl_id in alerted:  # after every reply is in: a read in between would take a later servo's reply
+            self.hardware_status_of(dxl_id)
         return out
 
     def sync_write_goal_current(self, goal: list[int]) -> None:
@@ -158,13 +174,31 @@ class XM430Bus:
         self.transact(f"write of address {addr} to servo {dxl_id}", once)
 
     def read1(self, dxl_id: int, addr: int) -> int:
+        return self.read(dxl_id, addr, 1)
+
+    def read(self, dxl_id: int, addr: int, size: int) -> int:
+        """One unsigned 1, 2 or 4-byte item of one servo."""
+        reader = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
+
         def once() -> int:
-            value, result, _ = self._ph.read1ByteTxRx(self._port, dxl_id, addr)
+            value, result, _ = reader(self._port, dxl_id, addr)
             if result != COMM_SUCCESS:
                 self._fail_comm(result, [dxl_id])
             return value
 
         return self.transact(f"read of address {addr} from servo {dxl_id}", once)
+
+    def read_block(self, dxl_id: int, addr: int, length: int) -> bytes:
+        """`length` bytes of one servo's control table from `addr`."""
+
+        def once() -> bytes:
+            data, result, error = self._ph.readTxRx(self._port, dxl_id, addr, length)
+            if result != COMM_SUCCESS:
+                self._fail_comm(result, [dxl_id])
+            self._check_error_byte(dxl_id, error & ~ALERT_BIT)
+            return bytes(data)
+
+        return self.transact(f"read of addresses {addr}..{addr + length - 1} from servo {dxl_id}", once)
 
     def reboot(self, dxl_id: int) -> None:
         def once() -> None:
@@ -174,9 +208,15 @@ class XM430Bus:
 
         self.transact(f"reboot of servo {dxl_id}", once)
 
+    def hardware_status_of(self, dxl_id: int) -> int:
+        """The servo's Hardware Error Status (70), kept in `hardware_status` too."""
+        status = self.read1(dxl_id, ADDR_HARDWARE_ERROR)
+        self.hardware_status[dxl_id] = status
+        return status
+
     def check_hardware(self, dxl_id: int) -> None:
         """HardwareFault when the servo has latched a hardware error."""
-        status = self.read1(dxl_id, ADDR_HARDWARE_ERROR)
+        status = self.hardware_status_of(dxl_id)
         if status:
             raise HardwareFault(
                 f"servo {dxl_id} on {self.port_name}: hardware error 0x{status:02x}:"

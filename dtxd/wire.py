@@ -262,13 +262,14 @@ def clock_offset(exchanges: Sequence[tuple[float, float, float]]) -> tuple[float
 
 # -- telemetry documents and JSON encoding ---------------------------------------------
 STATE_KEYS = ("time", "tick", "mode", "reason", "angle", "velocity", "torque", "band_peak")
-NOT_CONTROL_KEYS = ("angle", "velocity", "torque", "band_peak", "hit", "t")  # on state, or not for clients
+# on state, or not for clients
+NOT_CONTROL_KEYS = ("angle", "velocity", "torque", "band_peak", "hit", "t", "servos")
 
 
 def tick_documents(tick: dict) -> dict[str, dict]:
     """One tick's documents by key, `state`, `control`, and `event/hit` if it struck, from `TickRecord.as_dict()`."""
     docs = {
-        "state": {**{k: tick[k] for k in STATE_KEYS}, "o": tick["measured"]},
+        "state": {**{k: tick[k] for k in STATE_KEYS}, "o": tick["measured"], "servos": tick.get("servos")},
         "control": {k: v for k, v in tick.items() if k not in NOT_CONTROL_KEYS},
     }
     if tick["hit"]:

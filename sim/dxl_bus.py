@@ -7,7 +7,9 @@ process. The servos' control tables (`sim.dxl_servo`) live in shared memory
 (`sim.dxl_shared`); the world side here (`torques`, `sense`, driven by `sim.rig.BusPhysics`)
 runs each servo's controllers and motor (`sim.dxl_motor`) on copies of them. `faults` drops,
 corrupts, truncates or delays replies for tests, and `hardware_errors` starts servos with a
-hardware error latched (an overload from before: only a REBOOT clears it). `port` is a stable
+hardware error latched (an overload from before: only a REBOOT clears it). Each servo's
+surroundings (`ServoTwin.set_environment`: the air at 30 C, a 12 V supply) make its Present
+Temperature and Present Input Voltage; past its limits it latches the overheating or voltage error. `port` is a stable
 path (a symlink to the pty, as udev's /dev/serial/by-id links are): `unplug` pulls the USB
 adapter (the pty closes under its users and the path goes away) and `replug` brings a new pty
 back behind the same path.
@@ -33,7 +35,7 @@ import numpy as np
 
 from sim.dxl_motor import CENTRE, MotorModel
 from sim.dxl_server import BusServer, open_pty, point_link, raise_priority
-from sim.dxl_servo import ServoTwin
+from sim.dxl_servo import AIR, SUPPLY, ServoTwin
 from sim.dxl_shared import PRIORITIES, SENSOR, Faults, SharedBus
 from sim.dxl_table import BAUD_RATES
 
@@ -73,8 +75,9 @@ class DxlBusTwin:
         self.servos = [ServoTwin(table, sensor, self.lock) for table, sensor in blocks]
         self.motors = [MotorModel(stall_torque) for _ in ids]
         for sensor, servo, dxl_id in zip(self._shared.sensors, self.servos, ids, strict=True):
-            sensor.write(SENSOR.pack(CENTRE, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+            sensor.write(SENSOR.pack(CENTRE, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
             servo.reset_ram(eeprom=True)
+            servo.set_environment(AIR, SUPPLY)  # a room at 30 C, a 12 V supply
             servo.set("id", dxl_id)
             servo.set("baud_rate", rates[baudrate])
             if dxl_id in hardware_errors:  # powered up with the error latched: torque off until a REBOOT

@@ -18,6 +18,12 @@ overload error: the e-manual gives no figure, so the twin calls a servo overload
 Present Current (the joint's actual torque) is at least 90 % of the stall current with the
 shaft stalled (|Present Velocity| at most Moving Threshold), and trips after 5 s of that (a
 leaky count: time below it counts back down). Only when Shutdown (63) has bit 5, as by default.
+
+The winding heats with its current: a first-order model, `HEAT_AT_STALL` C above the air at
+the stall current held, approached with the time constant `HEAT_TAU`. ROBOTIS publishes no
+thermal figures; these make a servo held at its stall current reach the 80 C Temperature Limit
+in about nine minutes from 30 C air, while the arm's strikes at 0.3 N m (a tenth of stall) warm
+it by under 1 C. The servo's table (`sim.dxl_servo`) adds the heating to the air around it.
 """
 
 from __future__ import annotations
@@ -40,6 +46,8 @@ OVERLOAD_SECONDS = 5.0
 IN_POSITION_PULSES = 20  # Moving Status In-Position band (the e-manual gives none)
 FOLLOWING_ERROR_PULSES = 256  # Moving Status Following Error beyond this from the trajectory
 REVERSE, TIME_BASED = 0x01, 0x04  # Drive Mode bits
+HEAT_AT_STALL = 60.0  # C above the air, the stall current held for long
+HEAT_TAU = 300.0  # s, the winding's thermal time constant
 
 
 def reg(table: bytes, name: str) -> int:
@@ -68,6 +76,7 @@ class MotorModel:
         self.fault_seq = 0
         self.fault_bits = 0
         self._tripped = False
+        self.heat = 0.0  # C, the winding above the air around it
 
     @staticmethod
     def _offset(block: bytes) -> int:
@@ -77,6 +86,7 @@ class MotorModel:
     def torque(self, block: bytes, velocity: float, dt: float) -> float:
         """The joint torque (N m) this servo applies for the next dt s, from its table copy."""
         table = block[:TABLE_SIZE]
+        self._warm(dt)
         if self._tripped and reg(table, "hardware_error_status") & self.fault_bits:
             self._tripped = False  # the servo's table holds the error now (and torque is off)
         on = bool(reg(table, "torque_enable")) and not self._tripped
@@ -104,6 +114,12 @@ class MotorModel:
         else:  # 16: PWM
             tau = self._voltage(reg(table, "goal_pwm") / PWM_FULL, v)
         return sign * self._overload(table, tau, v, dt)
+
+    def _warm(self, dt: float) -> None:
+        """The winding's heating over dt s at the present current (first order, toward I^2 x the stall's)."""
+        stall_current = self.stall_torque / TORQUE_CONSTANT
+        target = HEAT_AT_STALL * (self.current / stall_current) ** 2
+        self.heat += (target - self.heat) * min(1.0, dt / HEAT_TAU)
 
     def _voltage(self, duty: float, v: float) -> float:
         """A PWM duty as a voltage on the motor: the torque-speed line, no back-EMF compensation."""
@@ -202,5 +218,15 @@ class MotorModel:
             status = 0x02 if self.ramp.ongoing else 0
         pwm = round(self.duty * PWM_FULL)
         return SENSOR.pack(
-            self.raw, speed, traj, vtraj, current, pwm, int(moving), status, self.fault_seq, self.fault_bits
+            self.raw,
+            speed,
+            traj,
+            vtraj,
+            current,
+            pwm,
+            int(moving),
+            status,
+            self.fault_seq,
+            self.fault_bits,
+            min(65535, round(100.0 * self.heat)),
         )

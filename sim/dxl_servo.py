@@ -35,6 +35,8 @@ GOAL_FIELDS = ("goal_pwm", "goal_current", "goal_velocity", "goal_position")
 CLEAR_MULTI_TURN = bytes([0x01, 0x44, 0x58, 0x4C, 0x22])  # CLEAR's parameters: option 1 and its key
 DRIVE_MODE_BITS = 0x01 | 0x04 | 0x08  # reverse, time-based profile, torque on by goal update
 TORQUE_ON_BY_GOAL = 0x08
+VOLTAGE_BIT, OVERHEATING_BIT = 0x01, 0x04  # Hardware Error Status and Shutdown bits
+AIR, SUPPLY = 30.0, 12.0  # C and V of a new twin's surroundings (`set_environment`)
 # The fields the world side keeps up to date (see `merge`).
 SENSED = frozenset(
     {
@@ -46,6 +48,8 @@ SENSED = frozenset(
         "velocity_trajectory",
         "moving",
         "moving_status",
+        "present_temperature",
+        "present_input_voltage",
     }
 )
 
@@ -98,12 +102,12 @@ class ServoTwin:
                 if self._depth == 0:
                     self._block.end()
 
-    def private(self) -> tuple[float, float, int, int, int]:
-        """(realtime-tick origin, last packet heard, multi-turn offset, goal writes, faults merged)."""
+    def private(self) -> tuple[float, float, int, int, int, float, float]:
+        """(realtime-tick origin, last packet heard, multi-turn offset, goal writes, faults merged, air C, supply V)."""
         return PRIVATE.unpack_from(self._private)
 
     def _set_private(self, **changes: float) -> None:
-        names = ("boot", "last_packet", "turn_offset", "goal_writes", "faults_merged")
+        names = ("boot", "last_packet", "turn_offset", "goal_writes", "faults_merged", "air", "supply")
         values = dict(zip(names, self.private(), strict=True)) | changes
         with self.writing():
             PRIVATE.pack_into(self._private, 0, *(values[n] for n in names))
@@ -119,6 +123,28 @@ class ServoTwin:
             raw = SENSOR.unpack(self._sensor.read())[0]
             self._set_private(boot=now, last_packet=now, turn_offset=-PULSES_PER_REV * (raw // PULSES_PER_REV))
 
+    # -- the surroundings: the air and the supply -----------------------------------------
+    def set_environment(self, temperature: float | None = None, voltage: float | None = None) -> None:
+        """The air around the servo (C) and its supply voltage (V): a hot room, a sagging supply.
+
+        Present Temperature (146) reads the air plus the winding's heating from its current
+        (`sim.dxl_motor`), Present Input Voltage (144) the supply. Outside the servo's limits
+        (Temperature Limit 31, Max/Min Voltage Limit 32/34) it latches the overheating or the
+        input voltage error where Shutdown (63) selects it, as the firmware does.
+        """
+        changes = {}
+        if temperature is not None:
+            changes["air"] = float(temperature)
+        if voltage is not None:
+            changes["supply"] = float(voltage)
+        with self.writing():
+            self._set_private(**changes)
+            self.merge()
+
+    def environment(self) -> tuple[float, float]:
+        """(air temperature C, supply voltage V)."""
+        return self.private()[5], self.private()[6]
+
     @property
     def alert(self) -> int:
         """The status packet's alert bit: set while a hardware error is latched."""
@@ -127,8 +153,11 @@ class ServoTwin:
     # -- the world side's report -----------------------------------------------------------
     def merge(self) -> None:
         """Copy the world side's latest present state in; latch the hardware errors it found."""
-        raw, vel, traj, vtraj, cur, pwm, moving, status, fault_seq, fault_bits = SENSOR.unpack(self._sensor.read())
+        raw, vel, traj, vtraj, cur, pwm, moving, status, fault_seq, fault_bits, heat = SENSOR.unpack(
+            self._sensor.read()
+        )
         with self.writing():
+            air, supply = self.environment()
             offset = self._raw_get(BY_NAME["homing_offset"]) + self.private()[2]
             for name, value in (
                 ("present_position", raw + offset),
@@ -139,12 +168,30 @@ class ServoTwin:
                 ("present_pwm", pwm),
                 ("moving", moving),
                 ("moving_status", status),
+                ("present_temperature", round(air + heat / 100.0)),
+                ("present_input_voltage", round(supply * 10.0)),
             ):
                 self.set(name, value)
             if fault_seq != self.private()[4]:
                 self._set_private(faults_merged=fault_seq)
                 if fault_bits:
                     self.raise_hardware_error(fault_bits)
+            self._check_limits()
+
+    def _check_limits(self) -> None:
+        """Latch the overheating (bit 2) and input voltage (bit 0) errors past the limits Shutdown selects."""
+        shutdown = self._raw_get(BY_NAME["shutdown"])
+        bits = 0
+        if shutdown & OVERHEATING_BIT and self._raw_get(BY_NAME["present_temperature"]) > self._raw_get(
+            BY_NAME["temperature_limit"]
+        ):
+            bits |= OVERHEATING_BIT
+        volts = self._raw_get(BY_NAME["present_input_voltage"])
+        low, high = self._raw_get(BY_NAME["min_voltage_limit"]), self._raw_get(BY_NAME["max_voltage_limit"])
+        if shutdown & VOLTAGE_BIT and not low <= volts <= high:
+            bits |= VOLTAGE_BIT
+        if bits & ~self._raw_get(BY_NAME["hardware_error_status"]):
+            self.raise_hardware_error(bits)
 
     def raise_hardware_error(self, bits: int) -> None:
         """Latch Hardware Error Status bits: torque drops, only a reboot clears it."""

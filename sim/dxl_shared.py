@@ -36,14 +36,16 @@ _LINK = 76  # u32: the adapter's state, one of LINK_STATES (the owner asks, the 
 LINK_STATES = ("plugged", "unplug", "unplugged", "replug")  # asked: unplug, replug; done: unplugged, plugged
 
 # Private area after each table: realtime-tick origin and last heard packet (f64, monotonic s),
-# multi-turn offset (i32), goal-position writes (u8, wraps), last fault report merged (u8).
-PRIVATE = struct.Struct("<ddiBB")
+# multi-turn offset (i32), goal-position writes (u8, wraps), last fault report merged (u8), and
+# the servo's surroundings: the air around it (C) and its supply (V), f32 each.
+PRIVATE = struct.Struct("<ddiBBff")
 PRIVATE_SIZE = 32
 TABLE_BLOCK = 4 + TABLE_SIZE + PRIVATE_SIZE
 # Sensor block: raw position (servo frame, 2048 at angle 0, no offsets), present velocity,
 # raw position trajectory, velocity trajectory, present current, present PWM, moving, moving
-# status, fault report counter and its Hardware Error Status bits.
-SENSOR = struct.Struct("<iiiihhBBBB")
+# status, fault report counter and its Hardware Error Status bits, and the winding's heating above
+# the air around it (u16, 0.01 C).
+SENSOR = struct.Struct("<iiiihhBBBBH")
 SENSOR_BLOCK = 4 + SENSOR.size
 SERVO_STRIDE = (TABLE_BLOCK + SENSOR_BLOCK + 63) // 64 * 64
 _SEQ = struct.Struct("<I")

@@ -174,3 +174,24 @@ def test_each_bad_command_gets_an_error_reply_and_the_daemon_keeps_controlling(d
     assert named in json.loads(replies[0].err.payload.to_bytes())["error"]
     assert wait_ticks(daemon, 2)
     assert daemon.mode == "run" and daemon.counters["ticks"] > ticks
+
+
+def test_a_sagging_servo_supply_shows_on_state_and_status_and_clears(daemon, zcfg) -> None:
+    """The twin's supply of servo 2 at 9.0 V (below its 9.5 V Min Voltage Limit): a warning, not a stop."""
+    servo = daemon.devices.twins.bus.servo(2)
+    st = request(zcfg, "sim", "status", None)["servos"]
+    assert st["ids"] == [1, 2] and st["voltage"] == [12.0, 12.0] and st["warning"] is False
+    assert 25 <= min(st["temperature"]) <= max(st["temperature"]) <= 40 and st["hardware_error"] == [0, 0]
+    assert st["limits"][0] == {"temperature": 80, "max_voltage": 16.0, "min_voltage": 9.5}
+    servo.set_environment(voltage=9.0)
+    try:
+        # The poll runs once a second: the next state shows it within about a second.
+        states = _collect(daemon, zcfg, "state", lambda got: bool(got) and got[-1]["servos"]["warning"])
+        assert states[-1]["servos"]["voltage"] == [12.0, 9.0] and states[-1]["mode"] == "run"
+        assert "servo 2: input voltage 9.0 V, below its Min Voltage Limit 9.5 V" in states[-1]["servos"]["warnings"][0]
+        st = request(zcfg, "sim", "status", None)["servos"]
+        assert st["warning"] is True and st["polls"] >= 2 and st["age"] < 3
+    finally:
+        servo.set_environment(voltage=12.0)
+    states = _collect(daemon, zcfg, "state", lambda got: bool(got) and not got[-1]["servos"]["warning"])
+    assert states[-1]["servos"]["warnings"] == []

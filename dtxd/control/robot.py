@@ -146,6 +146,10 @@ class DriverRobot:
         audio = (a.samples, a.age, a.missing) if a is not None else (None, math.inf, self.window)
         return self._perception.observe(t, reading, joints_time, snap.frame_time, image, audio)
 
+    def servo_health(self) -> dict:
+        """Temperature, input voltage and hardware errors of the servos, as the bus last read them."""
+        return self.devices.bus.health.as_dict()
+
     def _read_bus(self, bus):
         lock = self.devices.bus_lock  # the supervisor restarts a failed bus under it: never wait for that
         if not lock.acquire(blocking=False):

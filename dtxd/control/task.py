@@ -138,6 +138,7 @@ class TickRecord:
     sensor_to_command_ms: float | None  # capture of the frame the command came from -> its write
     overruns: int
     excursion_rad: float  # how far past a soft limit the arm was
+    servos: dict | None = None  # temperature, input voltage, hardware errors (drivers.xm430_health); None: no bus
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -322,7 +323,13 @@ class ControlTask:
             sensor_to_command_ms=None if math.isnan(sensor_to_command) else 1e3 * sensor_to_command,
             overruns=self.counters.overruns,
             excursion_rad=self._excursion(obs) if obs is not None else math.nan,
+            servos=self._servos(),
         )
+
+    def _servos(self) -> dict | None:
+        """The servos' health as last read, also when this tick's read failed (why a servo stopped)."""
+        health = getattr(self.robot, "servo_health", None)
+        return health() if health is not None else None
 
     def _filter(self, u: np.ndarray, obs: Observation) -> np.ndarray:
         """u through the safety layer at the observed joints, with the angles of one period before if read."""

@@ -63,6 +63,13 @@ def _latch(d: Running) -> dict:
     return {"file": str(latch.path) if latch.path else None, "ok": not latch.error, "error": latch.error or None}
 
 
+def _servos(d: Running) -> dict | None:
+    """The servos' temperature, input voltage, hardware errors, limits and warnings; None before the bus is open."""
+    if d.devices is None:
+        return None
+    return d.devices.bus.health.as_dict(full=True)
+
+
 def _recording(d: Running) -> dict | None:
     """The recorder's state: None when not recording; ok false, with the error, once it stopped."""
     r = d.recorder
@@ -106,6 +113,7 @@ def health(d: Running) -> dict:
             "view_frames_dropped": d.view.dropped if d.view else 0,
         },
         "drivers": _drivers(d),
+        "servos": _servos(d),
         "last_tick": _last_tick(d),
         "clock": d.clocks.status(),
     }
