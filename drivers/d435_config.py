@@ -10,13 +10,15 @@ class D435Config:
     """Which D435 to open and which colour stream to run."""
 
     enabled: bool = True  # false: no camera (a model that needs no image, or an install without [camera])
-    serial: str | None = None  # camera_info.serial_number; None: the only camera attached
+    # camera_info.serial_number, or "twin:PATH" (a twin robot's camera socket); None: the only camera
+    serial: str | None = None
     width: int = 640  # px, colour image width
     height: int = 480  # px, colour image height
     fps: int = 30  # frames/s, the colour stream's nominal rate
     queue_size: int = 4  # frames held for the listeners; beyond it the oldest is dropped and counted
     hold_frame_rate: bool = True  # auto-exposure priority off (where supported): exposure never slows fps
     stop_timeout: float = 1.0  # s, how long deactivate waits for the delivery thread to end
+    background: str = ""  # the empty-scene picture of `dtxd camera background`; empty: in the state folder
 
     def __post_init__(self) -> None:
         # A queue of 0 drops every frame in the delivery callback: the daemon would only ever

@@ -12,7 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from dtxd import __version__
-from dtxd.daemon.logs import LEVELS
+from dtxd.daemon.logs import LEVELS, prefixed, say, under_journal
 from dtxd.daemon.logs import set_level as set_log_level
 from dtxd.daemon.logs import setup as setup_logging
 
@@ -20,15 +20,24 @@ TYPES_ALL = ("1-", "2-", "3-", "1+", "2+", "3+")
 VARY_HELP = "with --lockstep: a twin varied by the seed (gear losses, link stiffness, drum place, noise; hardware.md)"
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, whose usage errors on stderr carry their priority (err) under the journal."""
+
+    def _print_message(self, message: str, file=None) -> None:
+        if message and (file is None or file is sys.stderr) and under_journal():  # None: argparse's stderr
+            message = prefixed(message.rstrip("\n"), 3) + "\n"
+        super()._print_message(message, file)
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dtxd", description=__doc__)
+    p = _Parser(prog="dtxd", description=__doc__)
     p.add_argument("--version", action="version", version=f"dtxd {__version__}")
     p.add_argument("--sim", action="store_true", help="shorthand for `dtxd run --sim`")
     p.add_argument("--config", type=Path, help="TOML config file (default: $DTXD_CONFIG, else /etc/dtxd/dtxd.toml)")
     p.add_argument("--log-level", choices=LEVELS, help="log level (default [daemon] log_level, info)")
     # The global options are accepted after the subcommand too (`dtxd run --config F`, as the
     # systemd unit writes it). SUPPRESS keeps a value given before the subcommand.
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("--config", type=Path, default=argparse.SUPPRESS, help="TOML config file")
     levels = {"choices": LEVELS, "help": "log level: debug, info, warning, error (default [daemon] log_level, info)"}
     common.add_argument("--log-level", default=argparse.SUPPRESS, **levels)
@@ -157,6 +166,13 @@ def _parser() -> argparse.ArgumentParser:
     setup.add_argument("--scan-baud", type=int, action="append", default=[], help="look at this rate only (repeatable)")
     servo_do.add_parser("zero", help="torque off; the pose the arm is held in becomes 0 rad (Homing Offset, config)")
     sub.add_parser("cameras", help="list the RealSense cameras: serial, firmware, USB type")
+    camera = sub.add_parser("camera", help="camera bring-up: background (the empty scene the silhouettes need)")
+    camera_do = camera.add_subparsers(dest="camera_action", required=True)
+    background = camera_do.add_parser("background", help="the median of N frames with the arm out of view, stored")
+    background.add_argument("--frames", type=int, default=30, help="frames to take the median of (default 30)")
+    background.add_argument("--yes", action="store_true", help="the arm is out of view already: do not ask")
+    twin = sub.add_parser("twin", help="the twins as a stand-alone robot that serves only addresses (rehearsal)")
+    twin.add_argument("twin_args", nargs=argparse.REMAINDER, help="DIR [--seed N] [--ids ...] | DIR --arm out|in")
     service = sub.add_parser("service", help="install or remove the systemd unit, the udev rules and the config")
     service.add_argument("action", choices=("install", "uninstall"))
     service.add_argument("--user", default="dtxd", help="the user the daemon runs as (default dtxd)")
@@ -218,7 +234,7 @@ def _robot_id(value: str) -> str:
 def _subparser(common: argparse.ArgumentParser) -> type[argparse.ArgumentParser]:
     """A subcommand parser class that inherits the global options of `common`."""
 
-    class Sub(argparse.ArgumentParser):
+    class Sub(_Parser):
         def __init__(self, **kwargs) -> None:
             super().__init__(**kwargs, parents=[common])
 
@@ -234,10 +250,10 @@ def main(argv: list[str] | None = None) -> int:
         code = exit_code(exc)
         if code is None:
             raise
-        print(f"dtxd: error: {exc}", file=sys.stderr)
+        say(f"dtxd: error: {exc}")  # under the journal at err (<3>), as a traceback's lines are
         return code
     except KeyboardInterrupt:
-        print("dtxd: interrupted", file=sys.stderr)
+        say("dtxd: interrupted", 5)  # notice
         return 130
 
 
@@ -254,7 +270,7 @@ def _sim_is_run(argv: list[str]) -> list[str]:
 # The subcommands of _parser (tests/test_bad_input.py checks that they agree).
 _COMMANDS = frozenset(
     {"run", "demo", "eval", "target", "pattern", "estop", "status", "watch", "view", "scan", "collect", "calibrate"}
-    | {"train", "servo", "cameras", "service", "play", "router", "rank"}
+    | {"train", "servo", "cameras", "camera", "twin", "service", "play", "router", "rank"}
 )
 
 
@@ -292,6 +308,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         "scan": _scan,
         "servo": _servo,
         "cameras": _cameras,
+        "camera": _camera,
+        "twin": _twin,
         "service": _service,
         "demo": _demo,
         "collect": _collect,
@@ -356,12 +374,13 @@ def _warm_up_of(model: object) -> Iterator[None]:
 
 def _run(args: argparse.Namespace) -> int:
     import asyncio
+    import logging
 
     from dtxd import config
     from dtxd.daemon.logs import tag_with_mode
     from dtxd.daemon.service import Daemon
     from dtxd.daemon.signals import StopSignals
-    from dtxd.daemon.statusline import Tally, report
+    from dtxd.daemon.statusline import Tally, report, summary
 
     cfg = _load_config(args)
     if getattr(args, "pattern", None):
@@ -393,7 +412,12 @@ def _run(args: argparse.Namespace) -> int:
         if getattr(args, "seconds", None):
             loop.call_later(args.seconds, stop.set)
         reporting = asyncio.create_task(report(daemon, tally, every, stop)) if every > 0 else None
-        await daemon.run(stop)
+        why = "error"
+        try:
+            await daemon.run(stop)
+            why = signals.caught.name if signals.caught is not None else f"--seconds {seconds:g}"
+        finally:  # on a terminal or not, whatever ended it: the run's closing summary
+            logging.getLogger("dtxd").info("%s", summary(daemon, tally, why))
         if reporting is not None:
             await reporting
 
@@ -642,6 +666,38 @@ def _cameras(args: argparse.Namespace) -> int:
     for camera in cameras:
         print(camera.line())
     return 0
+
+
+def _camera(args: argparse.Namespace) -> int:
+    from drivers.base import DriverError
+    from dtxd.control import background
+
+    cfg = _load_config(args)
+    if not 1 <= args.frames <= 300:
+        raise ValueError(f"--frames must be 1..300, got {args.frames}")
+    if not args.yes:
+        print(
+            "Take the arm out of the camera's view (lift it off, or swing it aside and hold it there);\n"
+            "leave the drum, the light and the camera as they will be when it plays. Enter when ready.",
+            file=sys.stderr,
+        )
+        input()
+    print(f"taking {args.frames} frames ...", file=sys.stderr)
+    image, quality, serial = background.capture(cfg.d435, args.frames)
+    problems = quality.problems(cfg.d435)
+    if problems:
+        raise DriverError("the picture is not a usable background, nothing stored: " + "; ".join(problems))
+    path = background.background_path(cfg)
+    background.store(path, image, quality, serial)
+    print(f"background of {serial}: {quality.width}x{quality.height}, mean grey {quality.mean:.0f}, -> {path}")
+    print("the daemon and dtxd collect read it from there; put the arm back before starting them")
+    return 0
+
+
+def _twin(args: argparse.Namespace) -> int:
+    from sim import robot
+
+    return robot.main(args.twin_args)
 
 
 def _service(args: argparse.Namespace) -> int:

@@ -107,8 +107,11 @@ class DaemonConfig:
     threads: int = 1  # torch threads of the optimisation (the loop and the drivers need the other core)
     state_dir: str = ""  # where the e-stop survives restarts; empty: $STATE_DIRECTORY, else ~/.local/state/dtxd
     log_level: str = "info"  # debug, info, warning or error; --log-level overrides it
+    bus_wait: float = 0.0  # s the daemon waits at start for the servo port and its servos; 0: until they come
 
     def __post_init__(self) -> None:
+        if not self.bus_wait >= 0:  # also refuses nan
+            raise ValueError(f"daemon.bus_wait must be >= 0 s (0: no limit), got {self.bus_wait}")
         if self.log_level not in ("debug", "info", "warning", "error"):
             got = short_repr(self.log_level)
             raise ValueError(f"daemon.log_level must be debug, info, warning or error, got {got}")
@@ -244,7 +247,13 @@ def _read(path: Path) -> str:
 
 # The keys that name files or folders. A relative one in a config file is relative to that file's
 # folder, not to wherever dtxd was started (a unit's working directory, a shell's).
-PATH_KEYS = {"daemon": ("model", "record", "state_dir"), "zenoh": ("config_file",), "collect": ("out",)}
+TWIN_CAMERA = "twin:"  # a [d435] serial naming a twin robot's camera socket (sim/rs_link.py), a path too
+PATH_KEYS = {
+    "daemon": ("model", "record", "state_dir"),
+    "d435": ("background",),
+    "zenoh": ("config_file",),
+    "collect": ("out",),
+}
 
 
 def _resolved(data: dict, folder: Path) -> dict:
@@ -255,6 +264,12 @@ def _resolved(data: dict, folder: Path) -> dict:
             value = table.get(key)
             if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
                 table[key] = str((folder / value).absolute())
+    camera = data.get("d435")
+    serial = camera.get("serial") if isinstance(camera, dict) else None
+    if isinstance(serial, str) and serial.startswith(TWIN_CAMERA):
+        socket = Path(serial[len(TWIN_CAMERA) :])
+        if not socket.is_absolute():  # a twin's socket, beside the config as every path key
+            camera["serial"] = TWIN_CAMERA + str((folder / socket).absolute())
     return data
 
 
@@ -277,6 +292,19 @@ def load(path: Path | None = None) -> Config:
         return Config(**kwargs)
     except ValueError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
+
+
+def state_dir(cfg: Config) -> Path:
+    """Where the daemon keeps what must survive a restart (the e-stop, the camera's background).
+
+    [daemon] state_dir, else systemd's $STATE_DIRECTORY (StateDirectory=dtxd: /var/lib/dtxd), else
+    $XDG_STATE_HOME/dtxd (~/.local/state/dtxd).
+    """
+    if cfg.daemon.state_dir:
+        return Path(cfg.daemon.state_dir)
+    if os.environ.get("STATE_DIRECTORY"):
+        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
+    return Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "dtxd"
 
 
 def check_writable(folder: str | Path, key: str) -> Path:

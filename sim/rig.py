@@ -14,6 +14,9 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
 
 from sim.dxl_bus import DxlBusTwin
 from sim.mic_twin import MicTwin
@@ -76,6 +79,12 @@ def run_paced(
             stop.wait(-lag)
 
 
+class FrameSink(Protocol):
+    """Whatever takes the rendered camera frames: the software D435 twin, or a socket to another process."""
+
+    def push(self, image: np.ndarray, timestamp_s: float) -> int: ...
+
+
 def _camera_twin(world: World, fps: int):
     """The D435 twin, imported here: a rig without a camera runs where pyrealsense2 is not installed."""
     from sim.rs_twin import RealSenseTwin
@@ -93,11 +102,14 @@ class TwinRig:
         ids: tuple[int, ...] = (1, 2),
         camera_fps: int = 30,
         camera: bool = True,
+        frames: FrameSink | None = None,
     ) -> None:
         self.world = World(params, seed=seed)
         self.bus = DxlBusTwin(ids, stall_torque=self.world.params.servo.stall_torque)
         self.physics = BusPhysics(self.world, self.bus)
-        self.camera = _camera_twin(self.world, camera_fps) if camera else None  # None: no frames are rendered
+        # Where rendered frames go: the in-process software D435, or `frames` (another process's
+        # camera, `sim.robot`); None: no frames are rendered.
+        self.camera = _camera_twin(self.world, camera_fps) if camera else frames
         self.camera_fps = camera_fps
         self.mic = MicTwin(self.world.params.sound.sample_rate)
         self.background = self.world.render_background() if camera else None

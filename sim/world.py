@@ -6,10 +6,12 @@ reach it through this API; nothing here knows about Dynamixel packets or RealSen
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import os
 import weakref
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,6 +82,7 @@ class World:
         self._qvel_prev = np.zeros(m.nv)
         self._force = np.zeros(6)
         self._renderer: mujoco.Renderer | None = None
+        self.arm_in_view = True  # False: render() draws the scene without the arm, as with the arm lifted out
         self.reset(seed)
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -211,7 +214,9 @@ class World:
             self._renderer = mujoco.Renderer(self.model, cam.height, cam.width)
             # Free the GL context before interpreter teardown, when OSMesa can no longer do it.
             weakref.finalize(self, self._renderer.close)
-        self._renderer.update_scene(self.data, camera="d435")
+        with contextlib.nullcontext() if self.arm_in_view else self._arm_hidden():
+            # The scene takes the geoms' colours here: a hidden arm must be hidden before it.
+            self._renderer.update_scene(self.data, camera="d435")
         return self._renderer.render()
 
     def pose(self) -> np.ndarray:
@@ -230,12 +235,18 @@ class World:
 
     def render_background(self) -> np.ndarray:
         """The D435's view of the empty scene (arm and stick hidden), for background subtraction."""
+        with self._arm_hidden():
+            return self.render().copy()
+
+    @contextlib.contextmanager
+    def _arm_hidden(self) -> Iterator[None]:
+        """The arm and its stick transparent while inside: the camera sees the scene without them."""
         m = self.model
         arm = m.body_rootid[m.geom_bodyid] == m.body("shoulder").id
         saved = m.geom_rgba[arm].copy()
         m.geom_rgba[arm, 3] = 0.0
         try:
-            return self.render().copy()
+            yield
         finally:
             m.geom_rgba[arm] = saved
 

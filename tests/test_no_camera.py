@@ -45,6 +45,6 @@ def test_a_model_that_sees_images_refuses_the_camera_off_by_name(tmp_path: Path)
 def test_recording_without_a_camera_is_refused_before_anything_is_armed(tmp_path: Path) -> None:
     cfg = _cfg(tmp_path, MODELS / "default" / "dtxnet-1-.pt", enabled=False)
     cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, record=str(tmp_path / "runs")))
-    with pytest.raises(ValueError, match=r"\[daemon\] record needs the camera"):
+    with pytest.raises(ValueError, match=r"\[d435\] enabled = false, but the run records a dataset"):
         Daemon(cfg, sim=True)
     assert not (tmp_path / "runs").exists()

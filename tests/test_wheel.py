@@ -104,7 +104,7 @@ def test_without_pyrealsense2_the_default_drums_on_the_servo_and_mic_twins(wheel
     cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
     done = _run(bin_dir, tmp_path, "--config", str(cfg), "run", "--sim", "--seconds", "15", "--status-every", "5")
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "running without the camera" in done.stderr
+    assert "opened 640x480" not in done.stderr  # the default 1- needs no camera
     asked, landed = _landed(done.stderr)
     assert asked >= 4 and landed >= asked - 2, done.stderr[-2000:]
     # A model that sees images cannot run there: one line naming the extra, EX_UNAVAILABLE.

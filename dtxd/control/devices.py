@@ -22,6 +22,8 @@ from drivers.d435 import D435Driver
 from drivers.mic import MicDriver
 from drivers.xm430 import XM430Driver
 from dtxd.config import Config
+from dtxd.control.background import camera_device
+from dtxd.control.background import load as load_background
 from dtxd.control.cache import StateCache
 
 log = logging.getLogger(__name__)
@@ -46,21 +48,20 @@ class Devices:
         return tuple(d for d in (self.bus, self.camera, self.mic) if d is not None)
 
 
-def camera_for(cfg: Config, needs_image: bool) -> bool:
-    """Whether to open the camera: off when the config says so or pyrealsense2 is missing, unless the model needs it.
+def camera_for(cfg: Config, needs_image: bool, records: bool = False, sim: bool = False) -> bool:
+    """Whether to open the camera: when the model sees images or the run records them (a dataset holds frames).
 
-    A model that needs an image refuses to start without one: ValueError for the config
-    (`[d435] enabled = false`), DriverError naming the missing extra for the install.
+    A run that needs the camera refuses to start without one: ValueError for the config
+    (`[d435] enabled = false`), DriverError naming the missing extra for the install. A 1-
+    that records nothing runs without it on a robot, whether a D435 is plugged in or not. On the
+    twin (`sim`), whose scene is always known, it is opened for `dtxd view` too where it can be.
     """
+    if not (needs_image or records):
+        return sim and cfg.view.rate > 0 and cfg.d435.enabled and d435.rs is not None
+    why = "the model sees images" if needs_image else "the run records a dataset, which holds frames"
     if not cfg.d435.enabled:
-        if needs_image:
-            raise ValueError("[d435] enabled = false, but the model sees images: enable the camera or use a 1- model")
-        return False
-    if d435.rs is None:
-        if needs_image:
-            d435.require_realsense()
-        log.warning("pyrealsense2 is not installed (the [camera] extra): running without the camera")
-        return False
+        raise ValueError(f"[d435] enabled = false, but {why}: enable the camera")
+    d435.require_realsense()
     return True
 
 
@@ -77,6 +78,8 @@ def open_devices(cfg: Config, sim: bool, seed: int, camera: bool = True) -> Iter
             xm430_cfg = dataclasses.replace(xm430_cfg, port=rig.bus.port)
             mic_cfg = dataclasses.replace(mic_cfg, device=rig.mic.device_name)
             device, background = (rig.camera.device if camera else None), rig.background
+        elif camera:
+            device = stack.enter_context(camera_device(cfg.d435))
         cam = D435Driver(cfg.d435, device=device) if camera else None
         dev = Devices(XM430Driver(xm430_cfg), cam, MicDriver(mic_cfg), None, background, rig)
         dev.cache = StateCache(audio_window=dev.mic.window)
@@ -87,8 +90,8 @@ def open_devices(cfg: Config, sim: bool, seed: int, camera: bool = True) -> Iter
         for driver in dev.drivers:
             stack.callback(driver.close)
             driver.configure()
-        if cam is not None and dev.background is None:
-            raise DriverError("no background frame: the empty-scene picture is needed for the silhouettes")
+        if cam is not None and dev.background is None:  # after the port's own checks: a wrong port is named first
+            dev.background = load_background(cfg)  # the robot's own empty scene; without it nothing is armed
         for driver in dev.drivers:
             driver.activate()
         if sim:

@@ -9,7 +9,9 @@ import logging
 import math
 import os
 import sys
+import threading
 import time
+import traceback
 
 log = logging.getLogger("dtxd")
 LOG_EVERY = 1.0  # s: at most one log line per key and kind of event in this long
@@ -27,16 +29,34 @@ def under_journal() -> bool:
     return (st.st_dev, st.st_ino) == (dev, ino)
 
 
+def priority(levelno: int) -> int:
+    """The syslog priority of a logging level: 2 critical, 3 error, 4 warning, 6 info, 7 debug."""
+    return next((p for level, p in sorted(SYSLOG.items(), reverse=True) if levelno >= level), 7)
+
+
+def prefixed(text: str, priority: int) -> str:
+    """Every line of `text` with `<priority>` first: journald reads a stream line by line, and a line
+    without its own prefix is stored at info (a traceback's lines under an error's first one)."""
+    return "\n".join(f"<{priority}>{line}" for line in text.split("\n"))
+
+
+def say(text: str, priority: int = 3) -> None:
+    """Write `text` on stderr as the process's own line (the CLI's fatal `dtxd: error: ...`), with its
+    priority under the journal (default 3, err), as is off it."""
+    print(prefixed(text, priority) if under_journal() else text, file=sys.stderr, flush=True)
+
+
 class JournalFormatter(logging.Formatter):
-    """`<N>` first, the syslog priority that journald reads off the line (sd-daemon(3)); no time: journald stamps it."""
+    """`<N>` first on every line, the syslog priority that journald reads off it (sd-daemon(3)); no time:
+    journald stamps it. A record of several lines (a traceback) keeps its priority on each of them."""
 
     def format(self, record: logging.LogRecord) -> str:
-        priority = next((p for level, p in sorted(SYSLOG.items(), reverse=True) if record.levelno >= level), 7)
-        return f"<{priority}>{super().format(record)}"
+        return prefixed(super().format(record), priority(record.levelno))
 
 
 def formatter(tagged: bool = False) -> logging.Formatter:
-    """One line per record: with its priority under systemd, else with a time and level (`tagged`: [robot mode])."""
+    """One line per record: with its priority under systemd (on each line of a traceback), else with a time and
+    level (`tagged`: [robot mode])."""
     body = ("[%(robot)s %(mode)s] " if tagged else "") + "%(name)s: %(message)s"
     if under_journal():
         return JournalFormatter(body)
@@ -57,10 +77,45 @@ class _Stderr(logging.StreamHandler):
 
 
 def setup(level: str = "info") -> None:
-    """The process's logging: one handler on stderr at `level` (one of LEVELS)."""
+    """The process's logging: one handler on stderr at `level` (one of LEVELS).
+
+    Under the journal, what Python itself writes on stderr gets a priority too: an uncaught
+    exception's traceback (in the main thread or another) and an exception it ignores are err
+    on every line, a warning from the `warnings` module goes through logging at warning.
+    """
     handler = _Stderr()
     handler.setFormatter(formatter())
     logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
+    if under_journal():
+        sys.excepthook = _journal_excepthook
+        threading.excepthook = _journal_thread_excepthook
+        sys.unraisablehook = _journal_unraisablehook
+        logging.captureWarnings(True)
+
+
+def _journal_excepthook(kind, value, tb) -> None:
+    """sys.excepthook under the journal: the traceback, each line at err."""
+    say(_traceback(kind, value, tb))
+
+
+def _traceback(kind, value, tb) -> str:
+    return "".join(traceback.format_exception(kind, value, tb)).rstrip("\n")
+
+
+def _journal_thread_excepthook(args: threading.ExceptHookArgs) -> None:
+    """threading.excepthook under the journal: as Python writes it, each line at err."""
+    if args.exc_type is SystemExit:
+        return
+    name = args.thread.name if args.thread is not None else threading.get_ident()
+    say(f"Exception in thread {name}:\n{_traceback(args.exc_type, args.exc_value, args.exc_traceback)}")
+
+
+def _journal_unraisablehook(unraisable) -> None:
+    """sys.unraisablehook under the journal ("Exception ignored in ..."), each line at err."""
+    what = unraisable.err_msg or "Exception ignored in"
+    if unraisable.object is not None:
+        what = f"{what}: {unraisable.object!r}"
+    say(f"{what}\n{_traceback(unraisable.exc_type, unraisable.exc_value, unraisable.exc_traceback)}")
 
 
 def set_level(level: str) -> None:

@@ -31,6 +31,7 @@ from dtxd.control.safety import EstopLatch
 from dtxd.control.task import Controller, ControlTask, TickRecord, WallClock
 from dtxd.control.timeline import Timeline, TimelineFull, make_pattern
 from dtxd.daemon.bridge import Bridge
+from dtxd.daemon.buswait import START_LIMIT, Keepalive, wait_for_bus
 from dtxd.daemon.clocks import Clocks, Wall
 from dtxd.daemon.logs import Throttle, log_mode
 from dtxd.daemon.notify import sd_notify
@@ -78,9 +79,8 @@ class Daemon:
             self.checkpoint, self.model_hash = None, None
             self.policy = baseline_policy(cfg, controller)
         self.trained, self.controller = self.policy.trained, self.policy.controller
-        self.camera = camera_for(cfg, self.controller.needs_image)  # before anything is armed
-        if cfg.daemon.record and not self.camera:
-            raise ValueError("[daemon] record needs the camera: a dataset holds its frames; set [d435] enabled")
+        # Before anything is armed: a run that needs the camera and cannot have it stops here.
+        self.camera = camera_for(cfg, self.controller.needs_image, bool(cfg.daemon.record), sim)
         if self.trained.calibration is None:
             raise ValueError("no sound calibration: set [sound] v_thre and v_ref, or give a DTXNET checkpoint")
         self.safety = safety_for(cfg, self.trained, EstopLatch(estop_path(cfg, self.robot)))
@@ -100,6 +100,9 @@ class Daemon:
         self.tick_listeners: list = []  # called with each TickRecord (eval records runs)
         self.observers: list = []  # called with each TickRecord and its Observation (eval's .rrd recordings)
         self._state = ("starting", "")
+        self._state_since = self.started
+        self.phase_seconds: dict[str, float] = {}  # s spent in each state of the daemon's own before the current one
+        self.waited = 0.0  # s waited for the servo bus at start
         self._identity = identity(self)
 
     # -- what it is doing ------------------------------------------------------------------
@@ -118,6 +121,13 @@ class Daemon:
     @property
     def last(self) -> TickRecord | None:
         return self.task.last if self.task is not None else None
+
+    def _set_state(self, state: str, reason: str = "") -> None:
+        """The daemon's own state (starting, waiting, run, stopped), the time spent in the one before counted."""
+        now = time.monotonic()
+        before = self._state[0]
+        self.phase_seconds[before] = self.phase_seconds.get(before, 0.0) + now - self._state_since
+        self._state, self._state_since = (state, reason), now
 
     # -- commands (on the event loop) ------------------------------------------------------
     def on_target(self, payload: bytes) -> dict:
@@ -205,9 +215,14 @@ class Daemon:
         self._modes = Throttle(loop, "{n:,} more mode changes in the last {s:.1f} s (the last: mode {last})")
         self._loop = loop
         halt, failed = threading.Event(), []
+        keepalive = Keepalive(sd_notify)
         try:
             self.bridge.open()  # first: a second daemon on the same endpoint stops before it opens any device
             self._say_estop_at_start()
+            if not self.sim:  # the twin's bus is always there; a robot's may answer only after the daemon started
+                await self._wait_for_bus(stop, keepalive)
+                if stop.is_set():
+                    return
             with open_devices(self.cfg, self.sim, self.seed, camera=self.camera) as dev:
                 self.devices = dev
                 await loop.run_in_executor(None, wait_for_sensors, dev, self.cfg.sound.window)
@@ -217,7 +232,8 @@ class Daemon:
                     self.task = self._task(dev, [self.view, *([recorder] if recorder else []), *self.observers])
                     gc.collect()  # start-up objects live as long as the process: keep them out of full passes
                     gc.freeze()
-                    self._state = ("run", "")
+                    self._set_state("run")
+                    keepalive.close()  # the control loop pings the watchdog from its first tick
                     log.info("mode run")
                     sd_notify(f"READY=1\nSTATUS=controlling {self.robot} with {self.controller.name}")
                     control = threading.Thread(target=self._control, args=(halt, failed, loop, stop), name="control")
@@ -231,11 +247,30 @@ class Daemon:
                 raise failed[0]
         finally:
             gc.unfreeze()  # a process that runs daemons one after another (eval, tests) frees them again
+            keepalive.close()
             sd_notify("STOPPING=1")
-            self._state = ("stopped", "")
+            self._set_state("stopped")
             for said in [*self._said.values(), self._modes]:
                 said.flush()
             self.bridge.close()
+
+    async def _wait_for_bus(self, stop: asyncio.Event, keepalive: Keepalive) -> None:
+        """Mode `waiting` until the servo port opens and every servo answers (dtxd.daemon.buswait).
+
+        Waiting, the daemon is up: it answers status with the reason, and tells systemd READY=1
+        with the reason as its STATUS=, the watchdog kept by `keepalive` until control runs.
+        """
+
+        def waiting(reason: str) -> None:
+            self._set_state("waiting", reason)
+            sd_notify(f"READY=1\nSTATUS=waiting for the servo bus: {reason}")
+            keepalive.start()
+
+        self.waited = await wait_for_bus(self.cfg.xm430, self.cfg.daemon.bus_wait, stop, waiting)
+        if self._state[0] == "waiting" and not stop.is_set():
+            self._set_state("starting")
+            sd_notify("STATUS=starting: the servo bus answers, opening the devices")
+            keepalive.limit(START_LIMIT)  # a start that hangs from here on is the watchdog's to end
 
     def _say_estop_at_start(self) -> None:
         latch = self.safety.latch

@@ -44,7 +44,8 @@ class StopSignals:
     def _caught(self, sig: signal.Signals, stop: asyncio.Event) -> None:
         if self.caught is None or self.caught.name in CLEAN:  # a fatal one, once caught, sets the exit code
             self.caught = sig
-        log.warning("%s: stopping, torque off", sig.name)
+        # A clean stop is what systemctl stop and Ctrl-C ask for: info. The others end as a failure: warning.
+        log.log(logging.INFO if sig.name in CLEAN else logging.WARNING, "%s: stopping, torque off", sig.name)
         stop.set()
 
     @property

@@ -3,28 +3,15 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 
+from dtxd.config import state_dir
 from dtxd.control.recorder import Recorder
 from dtxd.dataset import DatasetWriter
-
-
-def state_dir(cfg) -> Path:
-    """Where the daemon keeps what must survive a restart (the e-stop).
-
-    [daemon] state_dir, else systemd's $STATE_DIRECTORY (StateDirectory=dtxd: /var/lib/dtxd), else
-    $XDG_STATE_HOME/dtxd (~/.local/state/dtxd).
-    """
-    if cfg.daemon.state_dir:
-        return Path(cfg.daemon.state_dir)
-    if os.environ.get("STATE_DIRECTORY"):
-        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
-    return Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "dtxd"
 
 
 def estop_path(cfg, robot: str) -> Path:
