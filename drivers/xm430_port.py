@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import serial
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
+from drivers import holders
 from drivers.base import DeviceNotFound
 
 log = logging.getLogger(__name__)
@@ -62,9 +63,8 @@ def _open_error(name: str, exc: Exception) -> DeviceNotFound:
     """The error of a port that could not be opened: PortInUse when another process holds its lock."""
     code = getattr(exc, "errno", None)
     if code in (errno.EAGAIN, errno.EWOULDBLOCK):
-        return PortInUse(
-            f"servo port {name} is in use by another process (it holds the port's lock); stop that one first"
-        )
+        who = holders.named(holders.of_path(name)) or "another process"
+        return PortInUse(f"servo port {name} is in use by {who} (it holds the port's lock); stop that one first")
     reason = os.strerror(code) if isinstance(code, int) else str(exc)
     hint = " (`dtxd scan` lists the serial ports and the servos on them)" if code == errno.ENOENT else ""
     return DeviceNotFound(f"cannot open servo port {name}: {reason}{hint}")

@@ -250,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         code = exit_code(exc)
         if code is None:
             raise
-        say(f"dtxd: error: {exc}")  # under the journal at err (<3>), as a traceback's lines are
+        say(_error_line(exc))  # under the journal at err (<3>), as a traceback's lines are
         return code
     except KeyboardInterrupt:
         say("dtxd: interrupted", 5)  # notice
@@ -296,11 +296,30 @@ EXIT_CODES = (
 
 def exit_code(exc: BaseException) -> int | None:
     """The exit code of an error that ends a command with one line; None: a bug, for its traceback."""
+    if isinstance(exc, ModuleNotFoundError) and _extra_of(exc):
+        return EX_UNAVAILABLE
     for module, name, code in EXIT_CODES:
         cls = getattr(sys.modules.get(module), name, None)
         if cls is not None and isinstance(exc, cls):
             return code
     return None
+
+
+# The optional dependencies by their import name, and the extra of pyproject.toml that installs each.
+EXTRAS = {"mujoco": "sim", "rerun": "view", "mido": "midi", "pyrealsense2": "camera"}
+
+
+def _extra_of(exc: ModuleNotFoundError) -> str | None:
+    """The extra whose package is missing, or None for any other missing module (a bug: a traceback)."""
+    return EXTRAS.get((exc.name or "").split(".")[0])
+
+
+def _error_line(exc: Exception) -> str:
+    """The one line a handled error gets; a missing extra names what to install."""
+    extra = _extra_of(exc) if isinstance(exc, ModuleNotFoundError) else None
+    if extra is not None:
+        return f"dtxd: error: this needs the [{extra}] extra ({exc.name} is not installed): pip install 'dtxd[{extra}]'"
+    return f"dtxd: error: {exc}"
 
 
 def _dispatch(args: argparse.Namespace) -> int:
@@ -630,20 +649,20 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _scan(args: argparse.Namespace) -> int:
+    from drivers.base import DeviceNotFound
     from drivers.xm430_port import SCAN_BAUDRATES, list_serial_ports, scan
 
     ports = args.port or list_serial_ports()
     if not ports:
-        print("no serial ports found (is the U2D2 plugged in? pass --port for a pty)", file=sys.stderr)
-        return 1
+        raise DeviceNotFound("no serial ports found (is the U2D2 plugged in? pass --port for a pty)")
     print(f"scanning {', '.join(ports)} ...", file=sys.stderr)
     results = scan(ports, tuple(args.baud) or SCAN_BAUDRATES, skip_unopenable=not args.port)
     for r in results:
         servos = ", ".join(f"ID {i} (model {m})" for i, m in sorted(r.servos.items()))
         print(f"{r.port} at {r.baudrate} bit/s: {servos}")
-    if not results:
-        print("no servos answered", file=sys.stderr)
-        return 1
+    if not results:  # nothing to use: as a missing device, not a bug (exit 1)
+        bauds = ", ".join(map(str, tuple(args.baud) or SCAN_BAUDRATES))
+        raise DeviceNotFound(f"no servos answered on {', '.join(ports)} at {bauds} bit/s (servo supply on?)")
     return 0
 
 

@@ -184,7 +184,8 @@ def test_a_bridge_on_a_port_another_session_holds_fails_with_one_line_naming_it(
         with pytest.raises(RuntimeError) as err:
             second.open()
         assert type(err.value) is bridge_mod.BridgeError
-        assert str(err.value) == f"{endpoint} is in use: is another dtxd running?"
+        # The holder is this very process, which is not named: tests/test_port_holders.py names another's.
+        assert str(err.value) == f"{endpoint} is in use by another program (another dtxd? `ss -ltnp` names it)"
         # The first session is untouched: a client still reaches it.
         with zenoh.open(session_config(cfg, client=True)) as c:
             assert str(c.zid()) and str(first.zid())

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import zenoh
 
+from drivers import holders
 from dtxd.config import ZenohConfig
 from dtxd.daemon.logs import LOG_EVERY, Throttle
 from dtxd.transport import BridgeError, one_line, session_config
@@ -200,6 +201,16 @@ class Intake:
         return left
 
 
+def _holder(endpoints: tuple[str, ...] | list[str]) -> str:
+    """Who holds a TCP endpoint: another dtxd or another program, named with its pid where /proc shows it."""
+    ports = [int(e.rsplit(":", 1)[1]) for e in endpoints if e.startswith("tcp/") and e.rsplit(":", 1)[1].isdigit()]
+    found = [h for port in ports for h in holders.of_tcp_port(port)]
+    if not found:
+        return "another program (another dtxd? `ss -ltnp` names it)"
+    kind = "another dtxd" if any(holders.is_dtxd(cmd) for _, cmd in found) else "another program"
+    return f"{kind}: {holders.named(found)}"
+
+
 class Bridge:
     """One Zenoh session and every key of one robot."""
 
@@ -345,7 +356,7 @@ class Bridge:
         where = [e for e in (*self._cfg.listen, *self._cfg.connect) if e in text]
         endpoints = ", ".join(where or self._cfg.listen or self._cfg.connect) or "-"
         if "in use" in text or "os error 98" in text:
-            return f"{endpoints} is in use: is another dtxd running?"
+            return f"{endpoints} is in use by {_holder(where or self._cfg.listen)}"
         return f"cannot open the Zenoh session ({self._cfg.mode} on {endpoints}): {one_line(exc)}"
 
     def close(self) -> None:
