@@ -37,6 +37,7 @@ from drivers.xm430_bus import XM430Bus
 from drivers.xm430_health import POLL_PERIOD, Health, Limits
 from drivers.xm430_table import (
     ADDR_BUS_WATCHDOG,
+    ADDR_CURRENT_LIMIT,
     ADDR_GOAL_CURRENT,
     ADDR_OPERATING_MODE,
     ADDR_RETURN_DELAY,
@@ -61,6 +62,17 @@ R = TypeVar("R")
 # (12 V): this arm's 4 mm links and the drum need 0.3 N m (the paper's u_max), and a servo held
 # near stall overheats and trips its overload shutdown.
 TORQUE_CEILING = 1.0
+# The XM430-W210's conversion from Goal/Present Current to torque (e-manual): 2.69 mA per unit,
+# and its stall ratio, 3.0 N m at 2.3 A (12 V). The config may move them only within a narrow
+# band (a servo's own calibration, within the spread of the model), so that no config can turn
+# a command within `torque_limit` into more torque (issue 33: torque_constant = 0.1 and
+# current_unit = 1e-4 made 0.01 N m stall torque).
+KT_W210 = 3.0 / 2.3  # N m/A
+CURRENT_UNIT_W210 = 2.69e-3  # A per unit
+TORQUE_CONSTANT_RANGE = (0.9 * KT_W210, 1.1 * KT_W210)  # N m/A: +-10 %
+CURRENT_UNIT_RANGE = (0.99 * CURRENT_UNIT_W210, 1.01 * CURRENT_UNIT_W210)  # A: +-1 %, it is a register unit
+# The ceiling in Goal Current units, at the model's constants: 285 (0.9998 N m).
+CEILING_CURRENT = math.floor(TORQUE_CEILING / (KT_W210 * CURRENT_UNIT_W210))
 
 
 @dataclass(frozen=True)
@@ -89,6 +101,16 @@ class XM430Config:
             raise ValueError(f"torque_limit must be in (0, {TORQUE_CEILING}] N m, got {self.torque_limit}")
         if self.retries < 0:
             raise ValueError("retries must be >= 0")
+        for key, (lo, hi), unit, model in (
+            ("torque_constant", TORQUE_CONSTANT_RANGE, "N m/A", KT_W210),
+            ("current_unit", CURRENT_UNIT_RANGE, "A", CURRENT_UNIT_W210),
+        ):
+            value = getattr(self, key)
+            if not lo <= value <= hi:  # also refuses nan
+                raise ValueError(
+                    f"xm430.{key} must be in [{lo:.5g}, {hi:.5g}] {unit} (the XM430-W210's {model:.5g}"
+                    f" within {'10' if key == 'torque_constant' else '1'} %), got {value:g}"
+                )
         if not 0 <= self.zero_position <= 4095:
             # A zero beyond one turn reads the arm tens of radians away (20480: -26.5 rad at the
             # hard stops), which every limit downstream then fights at full torque.
@@ -96,6 +118,17 @@ class XM430Config:
                 f"xm430.zero_position must be 0..4095 (a Present Position within one encoder turn),"
                 f" got {self.zero_position}"
             )
+
+    @property
+    def current_limit(self) -> int:
+        """The Current Limit (38) written at activation, in Goal Current units: `torque_limit` at most.
+
+        Taken at the larger of the config's constants and the model's, so that the real torque
+        stays within `torque_limit` whichever of the two is the servo's truth; rounded down
+        (0.3 N m: 85 units, 0.298 N m; rounded to nearest, 86 would give 0.302 N m).
+        """
+        per_unit = max(self.torque_constant, KT_W210) * max(self.current_unit, CURRENT_UNIT_W210)
+        return min(CEILING_CURRENT, math.floor(self.torque_limit / per_unit + 1e-9))
 
 
 @dataclass(frozen=True)
@@ -193,6 +226,7 @@ class XM430Driver(Driver):
         cfg, bus = self.config, self._bus
         for dxl_id in cfg.ids:
             bus.write(dxl_id, ADDR_TORQUE_ENABLE, 1, 0)
+            self._set_current_limit(dxl_id)  # EEPROM: only with torque off
             bus.write(dxl_id, ADDR_OPERATING_MODE, 1, MODE_CURRENT)
             bus.write(dxl_id, ADDR_RETURN_DELAY, 1, cfg.return_delay_time)
             bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, 0)  # clears an earlier expiry
@@ -204,6 +238,24 @@ class XM430Driver(Driver):
             # Armed before the write: a write whose reply was lost may still have turned it on.
             self._armed.add(dxl_id)
             bus.write(dxl_id, ADDR_TORQUE_ENABLE, 1, 1)
+
+    def _set_current_limit(self, dxl_id: int) -> None:
+        """Current Limit (38) from `torque_limit`, so that the servo itself refuses more; checked by reading it back.
+
+        Written only when it differs: it is in EEPROM, which wears with every write.
+        """
+        bus, limit = self._bus, self.config.current_limit
+        if bus.read(dxl_id, ADDR_CURRENT_LIMIT, 2) != limit:
+            bus.write(dxl_id, ADDR_CURRENT_LIMIT, 2, limit)
+            log.info(
+                "%s: servo %d Current Limit set to %d (%g N m)", self.name, dxl_id, limit, self.config.torque_limit
+            )
+        got = bus.read(dxl_id, ADDR_CURRENT_LIMIT, 2)
+        if got != limit:
+            raise HardwareFault(
+                f"servo {dxl_id} on {self.config.port}: Current Limit reads {got} after writing {limit}"
+                " (xm430.torque_limit); the servo would not enforce the torque limit"
+            )
 
     def _on_deactivate(self) -> None:
         self._on_bus(self._torque_off)
@@ -371,7 +423,10 @@ class XM430Driver(Driver):
         if u.shape != (len(cfg.ids),) or not np.all(np.isfinite(u)):
             raise ValueError(f"torque must be {len(cfg.ids)} finite numbers, got {torque!r}")
         u = np.clip(u, -cfg.torque_limit, cfg.torque_limit)
-        goal = np.round(u / cfg.torque_constant / cfg.current_unit).astype(int)
+        # The ceiling in Goal Current units: the servo refuses a goal beyond its Current Limit,
+        # and a refused SYNC_WRITE (no reply) would leave the last goal standing.
+        limit = cfg.current_limit
+        goal = np.clip(np.round(u / cfg.torque_constant / cfg.current_unit), -limit, limit).astype(int)
         if not self._watchdog_armed:
             self._cycle_step(self._arm_watchdog)
         self._cycle_step(lambda: self._bus.sync_write_goal_current(goal.tolist()))

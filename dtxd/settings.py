@@ -13,7 +13,7 @@ import re
 import types
 import typing
 
-from drivers.xm430 import TORQUE_CEILING
+from drivers.xm430 import CURRENT_UNIT_RANGE, TORQUE_CEILING, TORQUE_CONSTANT_RANGE
 
 
 class ConfigError(ValueError):
@@ -25,8 +25,8 @@ _SEED = (0, 2**32 - 1, "")  # numpy and torch both take any seed of 32 bits
 # The range of every float key (both ends included), docs/config.md "Ranges". A key of a tuple
 # applies to each item; "key[i]" to one position. Nothing non-finite is ever accepted.
 RANGES: dict[str, tuple[float, float, str]] = {
-    "xm430.torque_constant": (0.1, 10.0, "N m/A"),
-    "xm430.current_unit": (1e-4, 1e-2, "A"),
+    "xm430.torque_constant": (*TORQUE_CONSTANT_RANGE, "N m/A"),  # the XM430-W210's 3.0/2.3 +-10 %
+    "xm430.current_unit": (*CURRENT_UNIT_RANGE, "A"),  # its 2.69 mA +-1 %
     "xm430.torque_limit": (0.01, TORQUE_CEILING, "N m"),
     "d435.stop_timeout": (0.05, 30.0, "s"),
     "mic.ring_seconds": (0.5, 60.0, "s"),

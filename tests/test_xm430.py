@@ -83,8 +83,9 @@ def test_write_clamps_and_converts_torque_to_goal_current(bus, driver) -> None:
     assert (bus.servo(1).get("goal_current"), bus.servo(2).get("goal_current")) == (57, -29)
     driver.write((5.0, -5.0))
     _flush(driver)
-    assert bus.servo(1).get("goal_current") == round(0.3 / KT / UNIT) == 86
-    assert bus.servo(2).get("goal_current") == -86
+    # 0.3 N m is 85.5 units: rounded down to the Current Limit, 85 (0.298 N m), never above (issue 33)
+    assert bus.servo(1).get("goal_current") == int(0.3 / KT / UNIT) == 85
+    assert bus.servo(2).get("goal_current") == -85
     with pytest.raises(ValueError, match="finite"):
         driver.write((float("nan"), 0.0))
 
