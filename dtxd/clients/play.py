@@ -7,12 +7,16 @@ What it does, in order; nothing is scheduled before the last check has passed:
    note number, else a track name), the notes no part takes onto every `--robot`; with neither,
    every note onto the only robot alive.
 3. Asks each robot, alive by its liveliness token, for its status: its control rate and
-   T_control.
+   T_control, and the model it runs (type and sha256).
 4. Turns each robot's notes into strikes: notes within half a tick of each other are one strike
-   (the louder), its volume o from the velocity (`VolumeCurve`, default 0.4..1.6 linear). A
+   (the louder), its volume o from the velocity (`VolumeCurve`, linear: `--volume`, else the
+   model's range from the playability table PLAYABILITY, velocity 127 the loudest strike the
+   model lands; 0.4..1.6 for a model the table does not hold, with a line saying so). A
    strike less than 2 ticks after the robot's previous one cannot be played: all of them are
    listed (bar, time, robot, gap), and play refuses to start (exit 65) unless
-   `--skip-unplayable`, which drops them and says so.
+   `--skip-unplayable`, which drops them and says so. The strikes closer after the previous
+   one than the model lands their volume at (the table's shortest gap) are listed as a
+   warning, by bar and time, and played.
 5. Has each daemon measure this machine's clock (`cmd/sync`: the daemon queries
    `dtxd/clock/<sender>`, which this process answers), so that its "at" times land on the
    daemon's clock.
@@ -44,6 +48,7 @@ from pathlib import Path
 
 import zenoh
 
+from dtxd import assets
 from dtxd.clients.client import TIMEOUT, ClientError, alive, find_robot, open_session, refusal
 from dtxd.clients.score import Note, Score, ScoreError, VolumeCurve, read_score
 from dtxd.config import ZenohConfig, check_robot_id
@@ -163,6 +168,9 @@ class Arm:
     uncertainty: float = math.nan
     mode: str = "run"  # when asked
     reason: str = ""
+    controller: str = ""  # what its status names: the daemon's controller, its model's type and sha256
+    model_type: str | None = None
+    model_sha256: str | None = None
 
     @property
     def period(self) -> float:
@@ -253,6 +261,119 @@ def timed(p: Plan, start: float, seconds: float, loop: bool) -> Iterator[tuple[f
             return
 
 
+# -- what the robot's model can play (issue 34) -------------------------------------------
+PLAYABILITY = "models/default/playability.json"  # per model: dtxd.experiments.playability writes it
+VELOCITY_FLOOR = 0.4  # o of velocity 1 where the model lands it: the low end of the map before tables
+LEVEL_SLACK = 0.05  # o: a strike this much above a level tabulated takes that level's gap
+
+
+@dataclass(frozen=True)
+class Reach:
+    """What a robot's model can play: the velocity map play uses by default, and the shortest gap per volume.
+
+    `gaps` holds (asked o, the shortest gap in s after the previous strike at which that volume
+    lands, None where not even its isolated notes do), measured with trains of one volume.
+    """
+
+    curve: VolumeCurve
+    source: str  # a line saying where the map comes from
+    gaps: tuple[tuple[float, float | None], ...] = ()
+    loudest: float | None = None  # o: the loudest strike the model lands
+    arm_loudest: float | None = None  # o: the oracle's, the arm's own limit
+
+    def shortest_gap(self, volume: float) -> float | None:
+        """The shortest gap (s) at which a strike of `volume` lands: that of the lowest level tabulated at or
+        above it (a louder strike needs at least as long a wind-up), the top level's above them all.
+        math.inf: not even isolated; None: no table."""
+        if not self.gaps:
+            return None
+        at_or_above = [g for o, g in self.gaps if o >= volume - LEVEL_SLACK] or [self.gaps[-1][1]]
+        return math.inf if at_or_above[0] is None else at_or_above[0]
+
+
+def load_playability(path: Path | None = None) -> dict | None:
+    """The shipped playability table (PLAYABILITY), or the one at `path`; None where there is none or unreadable."""
+    path = path or assets.path(PLAYABILITY)
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and isinstance(doc.get("models"), list) else None
+
+
+def reach_of(arm: Arm, table: dict | None) -> Reach:
+    """The robot's Reach from the table entry of the model its status names (by sha256); else today's map."""
+    fallback = VolumeCurve()
+    what = f"{arm.model_type} ({arm.model_sha256[:12]})" if arm.model_sha256 else f"controller {arm.controller!r}"
+    entry = None
+    if table is not None and arm.model_sha256:
+        entry = next((m for m in table["models"] if m.get("sha256") == arm.model_sha256), None)
+    oracle = (table or {}).get("oracle") or {}
+    arm_loudest = oracle.get("loudest") if isinstance(oracle.get("loudest"), float | int) else None
+    if entry is None or not entry.get("map"):
+        why = "no playability table" if table is None else f"no playability entry for {what}"
+        return Reach(
+            fallback,
+            f"{arm.robot}: {why}: velocities 1..127 -> o {fallback.low:g}..{fallback.high:g}, "
+            f"{_db(fallback.low)}..{_db(fallback.high)} (the map before tables; --volume LOW:HIGH sets it)",
+            arm_loudest=arm_loudest,
+        )
+    low, high = float(entry["map"]["low"]), float(entry["map"]["high"])
+    curve = VolumeCurve(low, high)
+    gaps = tuple(sorted((float(g["asked"]), g.get("shortest_gap_s")) for g in entry.get("gaps", [])))
+    limit = f"; the arm's own, the oracle's: o {arm_loudest:.2f}" if arm_loudest else ""
+    source = (
+        f"{arm.robot}: velocities 1..127 -> o {low:.2f}..{high:.2f}, {_db(low)}..{_db(high)}: "
+        f"velocity 127 asks the loudest strike {what} lands (o {high:.2f}{limit}; {PLAYABILITY})"
+    )
+    return Reach(curve, source, gaps, float(entry["loudest"]), arm_loudest)
+
+
+def _db(o: float) -> str:
+    """o as dB re o = 1 (the median hit of the calibration: o is a band-peak amplitude)."""
+    return f"{20 * math.log10(o):+.1f} dB"
+
+
+@dataclass(frozen=True)
+class Unlikely:
+    """A strike closer after the previous one than its volume lands at (Reach.shortest_gap)."""
+
+    robot: str
+    strike: Strike
+    gap: float  # s after the previous strike
+    shortest: float  # s; math.inf: not even an isolated note of its volume lands
+    join: bool = False
+
+    def line(self, bar_offset: int = 0) -> str:
+        where = " (the loop's join)" if self.join else ""
+        after = f"{1e3 * self.gap:.0f} ms after the previous strike{where}" if math.isfinite(self.gap) else "alone"
+        lands = (
+            f"the model lands it from {1e3 * self.shortest:.0f} ms apart"
+            if math.isfinite(self.shortest)
+            else "the model does not land it even alone"
+        )
+        at = f"  bar {self.strike.bar + bar_offset}, {self.strike.time:.3f} s, {self.robot}"
+        return f"{at}: o {self.strike.volume:.2f} {after}; {lands}"
+
+
+def unlikely(p: Plan, reach: Reach, seconds: float, loop: bool) -> list[Unlikely]:
+    """The strikes of the plan that the model is unlikely to land: closer than the shortest gap of their volume."""
+    out = []
+    previous = None
+    for s in p.first:
+        gap = math.inf if previous is None else s.time - previous.time
+        shortest = reach.shortest_gap(s.volume)
+        if shortest is not None and gap < shortest - 1e-6:
+            out.append(Unlikely(p.arm.robot, s, gap, shortest))
+        previous = s
+    if loop and p.first and p.again:
+        s, gap = p.again[0], seconds - p.first[-1].time + p.again[0].time
+        shortest = reach.shortest_gap(s.volume)
+        if shortest is not None and gap < shortest - 1e-6:
+            out.append(Unlikely(p.arm.robot, s, gap, shortest, join=True))
+    return out
+
+
 # -- the robots --------------------------------------------------------------------------
 def sender_id() -> str:
     """`play-<host>-<pid>`, in the characters a sender id may hold."""
@@ -283,7 +404,17 @@ def arm_of(session: zenoh.Session, robot: str) -> Arm:
         raise ClientError(f"dtxd/{robot}/status has no trained.control_rate and control.T_control") from None
     if not (math.isfinite(rate) and rate > 0 and steps > 0):
         raise ClientError(f"dtxd/{robot}/status: control rate {rate} and T_control {steps} cannot be played to")
-    return Arm(robot, rate, steps, mode=str(status.get("mode", "")), reason=str(status.get("reason", "")))
+    model = status.get("model") if isinstance(status.get("model"), dict) else {}
+    return Arm(
+        robot,
+        rate,
+        steps,
+        mode=str(status.get("mode", "")),
+        reason=str(status.get("reason", "")),
+        controller=str(status.get("controller", "")),
+        model_type=model.get("type") if isinstance(model.get("type"), str) else None,
+        model_sha256=model.get("sha256") if isinstance(model.get("sha256"), str) else None,
+    )
 
 
 class ClockServer:
@@ -529,13 +660,25 @@ def prepare(session: zenoh.Session, opts: Options, given: Input, out: Callable[[
     missing = [r for r in notes if r not in living]
     if missing:
         raise ClientError(f"not alive: {', '.join(missing)} (no liveliness token dtxd/<robot>/alive)")
-    plans = []
+    plans, reaches = [], []
+    table = load_playability()
     for robot, mine in notes.items():
         arm = arm_of(session, robot)
         if arm.mode != "run":
             why = f" ({arm.reason})" if arm.reason else ""
             out(f"{robot} is in mode {arm.mode}{why}: its hits will not sound until it runs")
-        plans.append(plan(arm, strikes(mine, arm.period, curve), score.seconds, opts.loop))
+        reach = reach_of(arm, table)
+        if opts.volume is None:
+            out(reach.source)
+        else:
+            reach = dataclasses.replace(reach, curve=curve)
+            if reach.loudest is not None and curve.high > reach.loudest + LEVEL_SLACK:
+                out(
+                    f"{robot}: --volume {opts.volume}: velocity 127 asks o {curve.high:g}, above the loudest "
+                    f"strike its model lands (o {reach.loudest:.2f})"
+                )
+        reaches.append(reach)
+        plans.append(plan(arm, strikes(mine, arm.period, reach.curve), score.seconds, opts.loop))
     refused = [r for p in plans for r in p.refused]
     if refused:
         bar_offset = opts.start - 1
@@ -548,7 +691,26 @@ def prepare(session: zenoh.Session, opts: Options, given: Input, out: Callable[[
         for line in lines:
             out(line)
         out(f"skipping {what}")
+    warn_unlikely(plans, reaches, score.seconds, opts.loop, opts.start - 1, out)
     return plans
+
+
+def warn_unlikely(
+    plans: Sequence[Plan], reaches: Sequence[Reach], seconds: float, loop: bool, bar_offset: int, out
+) -> list[Unlikely]:
+    """The strikes each robot's model is unlikely to land, a line each by bar and time, and a sum; nothing
+    is refused for them."""
+    found = [u for p, r in zip(plans, reaches, strict=True) for u in unlikely(p, r, seconds, loop)]
+    if not found:
+        return found
+    for u in sorted(found, key=lambda u: (u.strike.time, u.robot)):
+        out(u.line(bar_offset))
+    n, strikes_in_all = len(found), sum(len(p.first) for p in plans)
+    out(
+        f"warning: {n} of {strikes_in_all} strike{'s' if strikes_in_all != 1 else ''} closer after the previous one "
+        f"than their volume lands at on this model ({PLAYABILITY}); they are sent, and may not sound"
+    )
+    return found
 
 
 def play(cfg: ZenohConfig, opts: Options, out: Callable[[str], None] | None = None) -> int:
