@@ -1,26 +1,40 @@
-"""`dtxd servo setup` and `dtxd servo zero`: the servo bring-up commands, and storing the zero in the config.
+"""`dtxd servo setup` and `dtxd servo zero`: the servo bring-up commands, and storing their results in the config.
 
 The bus work is `drivers.xm430_setup`; this module turns the config and the command's options
 into its arguments, prints what it did, and writes `[xm430] zero_position` into the config
-file with tomlkit, so that the file's comments and layout stay as they were.
+file with tomlkit, so that the file's comments and layout stay as they were (`store_keys`).
+`limp_bus` is the bus with torque off that `dtxd servo range` and `dtxd servo jog`
+(`dtxd.bringup_range`, `dtxd.bringup_jog`) work on.
 """
 
 from __future__ import annotations
 
+import contextlib
+import math
 import os
 import stat
 import sys
 import tempfile
 import typing
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import tomlkit
 
+from drivers.base import DeviceNotFound, DriverError
 from drivers.xm430 import XM430Config
 from drivers.xm430_port import SCAN_BAUDRATES
-from drivers.xm430_setup import ZERO_READING, check_baudrate, setup, zero
+from drivers.xm430_setup import ZERO_READING, SetupBus, check_baudrate, setup, zero
+from drivers.xm430_table import ADDR_TORQUE_ENABLE, PULSES_PER_REV
 from dtxd.config import ConfigError
+
+JOINTS = ("shoulder", "elbow")  # the joints of [xm430] ids, in order
+# Servos that share an ID (factory-new XM430s are all ID 1, 57600 bit/s) answer at once: their
+# replies collide, and a broadcast ping finds none of them.
+SHARED_ID_HINT = (
+    "servos that share an ID (factory-new ones are all ID 1) garble each other's replies: connect one"
+    " servo at a time and run `dtxd servo setup --ids N` for each (docs/hardware.md, Bring-up)"
+)
 
 
 def parse_ids(text: str) -> tuple[int, ...]:
@@ -49,12 +63,55 @@ def setup_command(
     target_baud = check_baudrate(cfg.baudrate if baudrate is None else baudrate)
     rates = tuple(scan_baudrates) or SCAN_BAUDRATES
     print(f"looking for servos on {port} at {', '.join(map(str, rates))} bit/s ...", file=sys.stderr)
-    results = setup(port, target_ids, target_baud, cfg.return_delay_time, rates, retries=max(cfg.retries, 2))
+    try:
+        results = setup(port, target_ids, target_baud, cfg.return_delay_time, rates, retries=max(cfg.retries, 2))
+    except DeviceNotFound as exc:
+        if len(target_ids) > 1 and str(exc).startswith("no servo answered"):
+            raise DeviceNotFound(f"{exc}; {SHARED_ID_HINT}") from None
+        raise
     for r in results:
         print(r.line())
     if not any(r.changes for r in results):
         print(f"nothing changed: the servos on {port} were set up already")
     return 0
+
+
+def joint_name(index: int) -> str:
+    """Joint `index` (from 0, in the order of [xm430] ids) in words: "joint 1 (shoulder)"."""
+    return f"joint {index + 1}" + (f" ({JOINTS[index]})" if index < len(JOINTS) else "")
+
+
+def angle_of(cfg: XM430Config, position: int) -> float:
+    """A Present Position in rad, as the driver reads it ([xm430] zero_position is 0 rad)."""
+    return (position - cfg.zero_position) * (2.0 * math.pi / PULSES_PER_REV)
+
+
+@contextlib.contextmanager
+def limp_bus(cfg: XM430Config) -> Iterator[SetupBus]:
+    """The servo bus, locked, with every servo of `cfg.ids` answering and its torque off; torque off again at the end.
+
+    DeviceNotFound names the servos that do not answer (run `dtxd servo setup`). Whatever ends
+    the block (an error, Ctrl-C), every servo's torque is turned off before the port is let go.
+    """
+    bus = SetupBus(cfg.port, cfg.baudrate, max(cfg.retries, 2))
+    bus.open()
+    try:
+        missing = [i for i in cfg.ids if bus.ping(i) is None]
+        if missing:
+            raise DeviceNotFound(
+                f"servo{'s' * (len(missing) > 1)} {', '.join(map(str, missing))} not answering on {cfg.port} at"
+                f" {cfg.baudrate} bit/s: run `dtxd servo setup` (or `dtxd scan` to see what is there)"
+            )
+        for dxl_id in cfg.ids:
+            bus.write(dxl_id, ADDR_TORQUE_ENABLE, 1, 0)
+        yield bus
+    finally:
+        try:
+            for dxl_id in cfg.ids:
+                with contextlib.suppress(DriverError):  # each one tried, whatever the others do
+                    bus.write(dxl_id, ADDR_TORQUE_ENABLE, 1, 0)
+        finally:
+            bus.close()
 
 
 def zero_command(cfg: XM430Config, path: Path | None) -> int:
@@ -99,6 +156,16 @@ def store_zero(path: Path, zeros: Sequence[int]) -> None:
     else:
         raise ValueError(f"[xm430] zero_position is one value for all servos; {values} (they differ)")
     XM430Config(zero_position=value if isinstance(value, int) else tuple(zeros))  # its range check, before writing
+    store_keys(path, "xm430", {"zero_position": value}, values)
+
+
+def store_keys(path: Path, section: str, keys: dict[str, object], values: str) -> None:
+    """Set `keys` in [section] of the TOML file, keeping its comments and everything else in it.
+
+    The file is checked before anything is written, then replaced in one rename, so a failure
+    leaves it as it was; the ConfigError names the file and ends with `values` (what was not stored).
+    """
+    path = Path(path)
     _check_writable(path, values)
     try:
         doc = tomlkit.parse(path.read_text(encoding="utf-8")) if path.exists() else tomlkit.document()
@@ -106,11 +173,12 @@ def store_zero(path: Path, zeros: Sequence[int]) -> None:
         raise ConfigError(f"{path}: cannot read the config file: {exc}; {values}") from None
     except tomlkit.exceptions.ParseError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}; {values}") from None
-    if "xm430" not in doc:
-        doc["xm430"] = tomlkit.table()
-    if not isinstance(doc["xm430"], dict):
-        raise ConfigError(f"{path}: xm430 is not a table: fix [xm430] first; {values}")
-    doc["xm430"]["zero_position"] = value
+    if section not in doc:
+        doc[section] = tomlkit.table()
+    if not isinstance(doc[section], dict):
+        raise ConfigError(f"{path}: {section} is not a table: fix [{section}] first; {values}")
+    for key, value in keys.items():
+        doc[section][key] = value
     try:
         _replace(path, tomlkit.dumps(doc))
     except OSError as exc:

@@ -159,7 +159,7 @@ def _parser() -> argparse.ArgumentParser:
     scan = sub.add_parser("scan", help="list serial ports and the Dynamixel servos on them")
     scan.add_argument("--port", action="append", default=[], help="port to scan (repeatable); default: all")
     scan.add_argument("--baud", type=int, action="append", default=[], help="baud rate (repeatable)")
-    servo = sub.add_parser("servo", help="servo bring-up: setup (ID, baud rate, mode), zero (the joints' 0 rad)")
+    servo = sub.add_parser("servo", help="servo bring-up: setup (ID, baud, mode), zero (0 rad), range, jog")
     servo_do = servo.add_subparsers(dest="servo_action", required=True)
     setup = servo_do.add_parser("setup", help="find the servos, set ID, baud rate, current mode, return delay")
     setup.add_argument("--port", help="the servos' port (default [xm430] port)")
@@ -167,14 +167,26 @@ def _parser() -> argparse.ArgumentParser:
     setup.add_argument("--baudrate", type=int, help="baud rate to set, bit/s (default [xm430] baudrate)")
     setup.add_argument("--scan-baud", type=int, action="append", default=[], help="look at this rate only (repeatable)")
     servo_do.add_parser("zero", help="torque off; the pose the arm is held in becomes 0 rad (Homing Offset, config)")
+    srange = servo_do.add_parser("range", help="torque off; the joints moved by hand to their limits: soft limits")
+    srange.add_argument("--margin", type=float, default=0.1, help="rad kept inside each limit seen (default 0.1)")
+    srange.add_argument("--seconds", type=float, help="sample this long instead of until Enter (scripts)")
+    jog = servo_do.add_parser("jog", help="a short small torque pulse on each joint: which way it turns")
+    jog.add_argument("--torque", type=float, default=0.1, help="N m of each pulse (default 0.1)")
+    jog.add_argument("--seconds", type=float, default=0.3, help="s of each pulse (default 0.3)")
+    jog.add_argument("--yes", action="store_true", help="do not ask: no confirmation, no direction questions")
     sub.add_parser("cameras", help="list the RealSense cameras: serial, firmware, USB type")
+    sub.add_parser("mics", help="list the audio input devices, marking the one [mic] device selects")
     camera = sub.add_parser("camera", help="camera bring-up: background (the empty scene the silhouettes need)")
     camera_do = camera.add_subparsers(dest="camera_action", required=True)
     background = camera_do.add_parser("background", help="the median of N frames with the arm out of view, stored")
     background.add_argument("--frames", type=int, default=30, help="frames to take the median of (default 30)")
     background.add_argument("--yes", action="store_true", help="the arm is out of view already: do not ask")
     twin = sub.add_parser("twin", help="the twins as a stand-alone robot that serves only addresses (rehearsal)")
-    twin.add_argument("twin_args", nargs=argparse.REMAINDER, help="DIR [--seed N] [--ids ...] | DIR --arm out|in")
+    twin.add_argument(
+        "twin_args",
+        nargs=argparse.REMAINDER,
+        help="DIR [--seed N] [--ids ...] [--factory-new] | DIR --arm out|in, --unplug/--plug JOINT, --sweep, --joints",
+    )
     service = sub.add_parser("service", help="install or remove the systemd unit, the udev rules and the config")
     service.add_argument("action", choices=("install", "uninstall"))
     service.add_argument("--user", default="dtxd", help="the user the daemon runs as (default dtxd)")
@@ -272,7 +284,7 @@ def _sim_is_run(argv: list[str]) -> list[str]:
 # The subcommands of _parser (tests/test_bad_input.py checks that they agree).
 _COMMANDS = frozenset(
     {"run", "demo", "eval", "target", "pattern", "estop", "status", "watch", "view", "scan", "collect", "calibrate"}
-    | {"train", "servo", "cameras", "camera", "twin", "service", "play", "router", "rank"}
+    | {"train", "servo", "cameras", "mics", "camera", "twin", "service", "play", "router", "rank"}
 )
 
 
@@ -329,6 +341,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         "scan": _scan,
         "servo": _servo,
         "cameras": _cameras,
+        "mics": _mics,
         "camera": _camera,
         "twin": _twin,
         "service": _service,
@@ -671,10 +684,25 @@ def _scan(args: argparse.Namespace) -> int:
 def _servo(args: argparse.Namespace) -> int:
     from dtxd import bringup
 
-    xm430 = _load_config(args).xm430
+    cfg = _load_config(args)
+    xm430 = cfg.xm430
     if args.servo_action == "setup":
         return bringup.setup_command(xm430, args.port, args.ids, args.baudrate, args.scan_baud)
+    if args.servo_action == "range":
+        from dtxd.bringup_range import range_command
+
+        return range_command(cfg, config_path(args), args.margin, args.seconds)
+    if args.servo_action == "jog":
+        from dtxd.bringup_jog import jog_command
+
+        return jog_command(xm430, args.torque, args.seconds, args.yes)
     return bringup.zero_command(xm430, args.config)
+
+
+def _mics(args: argparse.Namespace) -> int:
+    from dtxd.bringup_mics import mics_command
+
+    return mics_command(_load_config(args).mic)
 
 
 def _cameras(args: argparse.Namespace) -> int:

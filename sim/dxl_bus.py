@@ -12,7 +12,10 @@ surroundings (`ServoTwin.set_environment`: the air at 30 C, a 12 V supply) make 
 Temperature and Present Input Voltage; past its limits it latches the overheating or voltage error. `port` is a stable
 path (a symlink to the pty, as udev's /dev/serial/by-id links are): `unplug` pulls the USB
 adapter (the pty closes under its users and the path goes away) and `replug` brings a new pty
-back behind the same path.
+back behind the same path. Servos may share an ID, as factory-new XM430s (all ID 1, 57600
+bit/s) do: each acts on a packet for that ID and their replies collide (a corrupt packet), so
+they are set up one at a time, with `unplug_servo` / `plug_servo` pulling one servo's cable out
+of the daisy chain (it is then off) and putting it back (it powers up).
 
 The EEPROM area of a control table (ID, Baud Rate, Operating Mode, Return Delay Time, Drive
 Mode, Homing Offset) is kept across a REBOOT, which resets the RAM area only, and a servo answers
@@ -34,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.dxl_motor import CENTRE, MotorModel
-from sim.dxl_server import BusServer, open_pty, point_link, raise_priority
+from sim.dxl_server import BusServer, open_pty, point_link, raise_priority, set_line_speed
 from sim.dxl_servo import AIR, SUPPLY, ServoTwin
 from sim.dxl_shared import PRIORITIES, SENSOR, Faults, SharedBus
 from sim.dxl_table import BAUD_RATES
@@ -57,14 +60,12 @@ class DxlBusTwin:
         priority: str = "auto",
         hardware_errors: dict[int, int] | None = None,
     ) -> None:
-        check_ids(ids)
+        check_ids(ids, distinct=False)  # servos may share an ID, as factory-new ones do
         hardware_errors = dict(hardware_errors or {})
         bad = {i: b for i, b in hardware_errors.items() if i not in ids or not 1 <= b <= 0xFF}
         if bad:
             raise ValueError(f"hardware_errors must map servo IDs of {ids} to Hardware Error Status bits, got {bad}")
-        rates = {bps: index for index, bps in BAUD_RATES.items()}
-        if baudrate not in rates:
-            raise ValueError(f"baud rate must be one of {', '.join(map(str, rates))} bit/s, got {baudrate}")
+        baud_index = _baud_index(baudrate)
         if serve not in SERVE_MODES or priority not in (*PRIORITIES, "auto"):
             raise ValueError(f"serve must be one of {SERVE_MODES} and priority auto or one of {PRIORITIES}")
         self.serve, self._priority = serve, priority
@@ -79,7 +80,7 @@ class DxlBusTwin:
             servo.reset_ram(eeprom=True)
             servo.set_environment(AIR, SUPPLY)  # a room at 30 C, a 12 V supply
             servo.set("id", dxl_id)
-            servo.set("baud_rate", rates[baudrate])
+            servo.set("baud_rate", baud_index)
             if dxl_id in hardware_errors:  # powered up with the error latched: torque off until a REBOOT
                 servo.raise_hardware_error(hardware_errors[dxl_id])
         # The server owns the pty from start() on (it closes and reopens it on unplug and replug).
@@ -185,6 +186,24 @@ class DxlBusTwin:
                 raise RuntimeError(f"the servo twin's server on {self.port} did not {ask} in {timeout:g} s")
             time.sleep(0.002)
 
+    def set_baudrate(self, baudrate: int) -> None:
+        """Every servo's Baud Rate (8) as `baudrate` (as powered up: 57600 from the factory); before `start`."""
+        baud_index = _baud_index(baudrate)
+        if self._proc is not None or self._thread is not None:
+            raise RuntimeError("set the servos' baud rate before the bus twin starts")
+        for servo in self.servos:
+            servo.set("baud_rate", baud_index)
+        set_line_speed(self._slave, baudrate)  # what a client that sets no speed finds
+
+    # -- the servos' cables ----------------------------------------------------------------
+    def unplug_servo(self, index: int) -> None:
+        """Pull servo `index` (construction order: the world's joint) out of the daisy chain: it is off."""
+        self.servos[index].set_plugged(False)
+
+    def plug_servo(self, index: int) -> None:
+        """Plug servo `index` back in: it powers up with its EEPROM (ID, Baud Rate) as it was."""
+        self.servos[index].set_plugged(True)
+
     def servo(self, dxl_id: int) -> ServoTwin:
         """The servo with this ID (KeyError when there is none)."""
         for s in self.servos:
@@ -212,13 +231,25 @@ class DxlBusTwin:
                 sensor.write(m.sense(table.read(), float(a), float(v), float(t)))
 
 
-def check_ids(ids: tuple[int, ...] | list[int]) -> None:
-    """Servo IDs a bus can hold: at least one, distinct, each 0..252 (253.. are reserved)."""
+def _baud_index(baudrate: int) -> int:
+    """The Baud Rate (8) value of `baudrate` bit/s; ValueError naming the rates there are."""
+    rates = {bps: index for index, bps in BAUD_RATES.items()}
+    if baudrate not in rates:
+        raise ValueError(f"baud rate must be one of {', '.join(map(str, rates))} bit/s, got {baudrate}")
+    return rates[baudrate]
+
+
+def check_ids(ids: tuple[int, ...] | list[int], distinct: bool = True) -> None:
+    """Servo IDs a bus can hold: at least one, each 0..252 (253.. are reserved), distinct unless not `distinct`.
+
+    A bus may hold servos that share an ID (factory-new XM430s all answer at ID 1): they collide
+    when addressed, and bring-up sets them up one at a time.
+    """
     if not ids:
         raise ValueError("no servo IDs given")
     bad = sorted({i for i in ids if not 0 <= i <= 252})
     if bad:
         raise ValueError(f"servo IDs must be 0..252, got {', '.join(map(str, bad))}")
     twice = sorted({i for i in ids if list(ids).count(i) > 1})
-    if twice:
+    if twice and distinct:
         raise ValueError(f"servo IDs must be distinct, {', '.join(map(str, twice))} given twice")

@@ -108,6 +108,7 @@ class BusServer:
         self._parser = p.PacketParser()
         self._registered: dict[int, tuple[int, bytes]] = {}  # REG_WRITE per servo index: (addr, data)
         self._speed = 0
+        self._outbox: list[bytes] | None = None  # the replies to the packet being answered
         self._handlers: dict[int, Callable[[p.Packet], None]] = {
             p.PING: self._ping,
             p.READ: self._read,
@@ -192,24 +193,57 @@ class BusServer:
         self._master = self._slave = -1
 
     # -- addressing ------------------------------------------------------------------------
-    def _present(self, dxl_id: int) -> ServoTwin | None:
-        """The servo with this ID if it hears the bus now: not removed, at the line's baud rate."""
+    def _present_all(self, dxl_id: int) -> list[ServoTwin]:
+        """The servos with this ID that hear the bus now: plugged in, not removed, at the line's baud rate.
+
+        More than one when servos share an ID (factory-new ones are all ID 1): each of them acts
+        on a packet for it, and their replies collide (`_flush`).
+        """
         if dxl_id in self.faults.removed:
-            return None
-        for s in self.servos:
-            if s.dxl_id == dxl_id and BAUD_RATES.get(s.get("baud_rate")) == self._speed:
-                return s
-        return None
+            return []
+        return [
+            s
+            for s in self.servos
+            if s.dxl_id == dxl_id and s.plugged and BAUD_RATES.get(s.get("baud_rate")) == self._speed
+        ]
+
+    def _present(self, dxl_id: int) -> ServoTwin | None:
+        """The first servo with this ID that hears the bus now, None when none does."""
+        return next(iter(self._present_all(dxl_id)), None)
 
     def _targets(self, pk: p.Packet) -> list[ServoTwin]:
         if pk.dxl_id != p.BROADCAST_ID:
-            s = self._present(pk.dxl_id)
-            return [s] if s else []
+            return self._present_all(pk.dxl_id)
         if pk.instruction in _READS:
-            return [s for s in (self._present(i) for i, _, _ in _listed(pk)) if s]
-        return [s for s in (self._present(x.dxl_id) for x in self.servos) if s]
+            return [s for i, _, _ in _listed(pk) for s in self._present_all(i)]
+        return [s for s in self.servos if s in self._present_all(s.dxl_id)]
 
     def _dispatch(self, pk: p.Packet) -> None:
+        self._outbox = []
+        try:
+            self._dispatch_locked(pk)
+        finally:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Write the replies to one packet; those of servos that share an ID collide on the line.
+
+        Two servos at one ID answer at the same moment (same Return Delay Time): on the
+        half-duplex line the bytes a client reads are the two replies' bits ANDed (a driven
+        low wins), with a broken CRC. dynamixel-sdk sees a corrupt packet, as on a real bus.
+        """
+        outbox, self._outbox = self._outbox or [], None
+        by_id: dict[int, list[bytes]] = {}
+        for reply in outbox:
+            by_id.setdefault(_reply_id(reply), []).append(reply)
+        for reply in outbox:
+            same = by_id[_reply_id(reply)]
+            if len(same) == 1:
+                os.write(self._master, reply)
+            elif reply is same[0]:
+                os.write(self._master, _collide(same))
+
+    def _dispatch_locked(self, pk: p.Packet) -> None:
         with self.shared.lock:
             targets = self._targets(pk)
             now = time.monotonic()
@@ -238,7 +272,10 @@ class BusServer:
         if delay + extra > 0:
             time.sleep(delay + extra)
         if reply is not None:
-            os.write(self._master, reply)
+            if self._outbox is None:
+                os.write(self._master, reply)
+            else:  # written once the packet is done: `_flush`
+                self._outbox.append(reply)
 
     def _reply(self, s: ServoTwin, error: int, params: bytes = b"", instruction: int = 0, reply_id: int = -1) -> None:
         if self._answers(s, instruction):
@@ -256,8 +293,7 @@ class BusServer:
             self._reply(s, 0, info, p.PING)
 
     def _read(self, pk: p.Packet) -> None:
-        s = self._present(pk.dxl_id)
-        if s is not None and len(pk.params) == 4:
+        for s in self._targets(pk) if len(pk.params) == 4 else ():
             addr, length = struct.unpack("<HH", pk.params)
             self._reply(s, *self._read_one(s, addr, length), p.READ)
 
@@ -318,8 +354,7 @@ class BusServer:
 
     def _sync_read(self, pk: p.Packet) -> None:
         for dxl_id, addr, length in _listed(pk):
-            s = self._present(dxl_id)
-            if s is not None:
+            for s in self._present_all(dxl_id):
                 self._reply(s, *self._read_one(s, addr, length), p.READ)
 
     _bulk_read = _sync_read
@@ -328,8 +363,7 @@ class BusServer:
         addr, length = struct.unpack("<HH", pk.params[:4])
         body = pk.params[4:]
         for i in range(0, len(body) - length, length + 1):
-            s = self._present(body[i])
-            if s is not None:
+            for s in self._present_all(body[i]):
                 s.write(addr, body[i + 1 : i + 1 + length])
 
     def _bulk_write(self, pk: p.Packet) -> None:
@@ -338,8 +372,7 @@ class BusServer:
             dxl_id, addr, length = pk.params[i], *struct.unpack("<HH", pk.params[i + 1 : i + 5])
             data = pk.params[i + 5 : i + 5 + length]
             i += 5 + length
-            s = self._present(dxl_id)
-            if s is not None and len(data) == length:
+            for s in self._present_all(dxl_id) if len(data) == length else ():
                 s.write(addr, data)
 
     def _fast_read(self, pk: p.Packet) -> None:
@@ -365,6 +398,21 @@ def _listed(pk: p.Packet) -> list[tuple[int, int, int]]:
         addr, length = struct.unpack("<HH", pk.params[:4])
         return [(dxl_id, addr, length) for dxl_id in pk.params[4:]]
     return [(pk.params[i], *struct.unpack("<HH", pk.params[i + 1 : i + 5])) for i in range(0, len(pk.params) - 4, 5)]
+
+
+def _reply_id(reply: bytes) -> int:
+    """The ID a status packet comes from (-1 for a fragment too short to have one)."""
+    return reply[4] if len(reply) > 4 else -1
+
+
+def _collide(replies: list[bytes]) -> bytes:
+    """What a client reads when these replies go out at once: their bytes ANDed, the CRC broken."""
+    out = bytearray(b"\xff" * max(len(r) for r in replies))
+    for r in replies:
+        for k, b in enumerate(r):
+            out[k] &= b
+    out[-1] ^= 0x5A
+    return bytes(out)
 
 
 _READS = (p.SYNC_READ, p.BULK_READ, p.FAST_SYNC_READ, p.FAST_BULK_READ)

@@ -102,12 +102,13 @@ class ServoTwin:
                 if self._depth == 0:
                     self._block.end()
 
-    def private(self) -> tuple[float, float, int, int, int, float, float]:
-        """(realtime-tick origin, last packet heard, multi-turn offset, goal writes, faults merged, air C, supply V)."""
+    def private(self) -> tuple[float, float, int, int, int, float, float, int]:
+        """(realtime-tick origin, last packet heard, multi-turn offset, goal writes, faults merged, air C, supply V,
+        unplugged)."""
         return PRIVATE.unpack_from(self._private)
 
     def _set_private(self, **changes: float) -> None:
-        names = ("boot", "last_packet", "turn_offset", "goal_writes", "faults_merged", "air", "supply")
+        names = ("boot", "last_packet", "turn_offset", "goal_writes", "faults_merged", "air", "supply", "unplugged")
         values = dict(zip(names, self.private(), strict=True)) | changes
         with self.writing():
             PRIVATE.pack_into(self._private, 0, *(values[n] for n in names))
@@ -122,6 +123,23 @@ class ServoTwin:
             # At power-on the encoder knows one turn only: the multi-turn count starts again.
             raw = SENSOR.unpack(self._sensor.read())[0]
             self._set_private(boot=now, last_packet=now, turn_offset=-PULSES_PER_REV * (raw // PULSES_PER_REV))
+
+    # -- the cable: in the daisy chain or pulled out ----------------------------------------
+    @property
+    def plugged(self) -> bool:
+        """Whether the servo's cable is in the bus's daisy chain: powered and hearing the bus."""
+        return not self.private()[7]
+
+    def set_plugged(self, plugged: bool) -> None:
+        """Pull the servo's cable out of the daisy chain, or plug it back in.
+
+        The cable carries the supply too: pulled out, the servo is off (it hears nothing and
+        drives nothing); plugged back in, it powers up as after a REBOOT, its EEPROM (ID, Baud
+        Rate, ...) kept. A factory-new bus is set up one servo at a time this way.
+        """
+        with self.writing():
+            self.reset_ram()
+            self._set_private(unplugged=int(not plugged))
 
     # -- the surroundings: the air and the supply -----------------------------------------
     def set_environment(self, temperature: float | None = None, voltage: float | None = None) -> None:

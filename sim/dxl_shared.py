@@ -36,9 +36,10 @@ _LINK = 76  # u32: the adapter's state, one of LINK_STATES (the owner asks, the 
 LINK_STATES = ("plugged", "unplug", "unplugged", "replug")  # asked: unplug, replug; done: unplugged, plugged
 
 # Private area after each table: realtime-tick origin and last heard packet (f64, monotonic s),
-# multi-turn offset (i32), goal-position writes (u8, wraps), last fault report merged (u8), and
-# the servo's surroundings: the air around it (C) and its supply (V), f32 each.
-PRIVATE = struct.Struct("<ddiBBff")
+# multi-turn offset (i32), goal-position writes (u8, wraps), last fault report merged (u8),
+# the servo's surroundings: the air around it (C) and its supply (V), f32 each, and whether its
+# cable is pulled out of the daisy chain (u8, 0: plugged in; `ServoTwin.set_plugged`).
+PRIVATE = struct.Struct("<ddiBBffB")
 PRIVATE_SIZE = 32
 TABLE_BLOCK = 4 + TABLE_SIZE + PRIVATE_SIZE
 # Sensor block: raw position (servo frame, 2048 at angle 0, no offsets), present velocity,
