@@ -193,9 +193,12 @@ def test_estop_toggles_log_a_few_lines_and_the_last_state_is_named(daemon, caplo
     started = time.monotonic()
     with zenoh.open(session_config(ZCFG, client=True)) as s:
         assert wait_routed(s, "dtxd/sim/cmd/estop")
-        for i in range(200):
+        # Paced within the e-stop lane's rate: faster, an engage supersedes the clears queued
+        # before it (issue 33), and the arm stays stopped instead of toggling.
+        for i in range(160):
             payload = json.dumps({"v": 1, "estop": i % 2 == 0})
             s.put("dtxd/sim/cmd/estop", payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(1 / 40)
     assert wait_for(lambda: any("more commands on cmd/estop" in m for m in caplog.messages), 3)
     assert wait_for(lambda: any("more mode changes" in m for m in caplog.messages), 3)
     took = time.monotonic() - started

@@ -18,6 +18,12 @@ second, and a dropped `get` is answered "busy". The e-stop has a lane of its own
 first, so a flood on the other keys cannot delay it. A bad command never raises out of here,
 and a flood of them is logged as one line per key and second, with a count of the rest.
 
+Nothing can keep an e-stop that parses as engage from engaging (issue 33): an e-stop payload is
+parsed in the Zenoh callback, and a malformed one is dropped there, before it takes a place in
+the lane, counted (`estop_malformed`) and answered or published at once, logged once a second.
+An engage supersedes the clears queued before it (answered "superseded"): the lane ahead of it
+holds only engages, so the first e-stop handled engages the arm.
+
 A handler may return an awaitable (`cmd/sync`, which queries the sender's clock): it runs as a
 task on the loop, a bounded number at once, and its query is answered when it is done, so the
 loop goes on draining the other commands meanwhile. `clock` is answered on Zenoh's thread, at a
@@ -42,7 +48,7 @@ from drivers import holders
 from dtxd.config import ZenohConfig
 from dtxd.daemon.logs import LOG_EVERY, Throttle
 from dtxd.transport import BridgeError, one_line, session_config
-from dtxd.wire import CommandError, dumps
+from dtxd.wire import CommandError, dumps, parse_estop
 
 log = logging.getLogger(__name__)
 COMMANDS = ("cmd/target", "cmd/pattern", "cmd/estop", "cmd/clear", "cmd/sync")
@@ -131,23 +137,34 @@ class Intake:
         self._drops: collections.Counter[str] = collections.Counter()  # by key, since the last report
         self._reporting = False  # a drop report is scheduled
         self.on_drops: Callable[[dict[str, int]], None] | None = None  # on the loop, once a second at most
+        self.superseded = 0  # e-stop clears removed unhandled by an engage that came after them
+        self.on_superseded: Callable[[str, zenoh.Query], None] | None = None  # answers one, on a Zenoh thread
 
-    def offer(self, name: str, payload: Callable[[], bytes], query: zenoh.Query | None) -> bool:
+    def offer(
+        self, name: str, payload: Callable[[], bytes], query: zenoh.Query | None, engage: bool | None = None
+    ) -> bool:
         """Queue one command (on a Zenoh thread); False when it was dropped.
 
         `payload` gives its bytes, asked for only when it is queued: a dropped one costs no copy.
+        `engage`: an e-stop's, parsed: an engage first removes the clears queued before it.
         """
         q = self._queues[0 if name in URGENT else 1]
+        superseded: list[zenoh.Query] = []
         with self._lock:
             if self._closed:
                 return False
+            if engage:
+                kept = [item for item in q.items if item[3] is not False]
+                superseded = [item[2] for item in q.items if item[3] is False and item[2] is not None]
+                self.superseded += len(q.items) - len(kept)
+                q.items = collections.deque(kept)
             full = len(q.items) >= q.lane.queue
             if full:
                 self.dropped += 1
                 self._drops[name] += 1
                 wake, report, self._reporting = False, not self._reporting, True
             else:
-                q.items.append((name, payload(), query))
+                q.items.append((name, payload(), query, engage))
                 # An e-stop wakes the loop even while a drain waits for the other lane's tokens.
                 wake, report = not self._armed or name in URGENT, False
                 self._armed = True
@@ -155,6 +172,9 @@ class Intake:
             self._soon(self._drain)
         if report:
             self._soon(self._loop.call_later, LOG_EVERY, self._report)
+        for superseded_query in superseded:
+            if self.on_superseded is not None:
+                self.on_superseded(name, superseded_query)
         return not full
 
     @property
@@ -179,8 +199,8 @@ class Intake:
             waiting = [q for q in self._queues if q.items]
             again = self._armed = bool(waiting) and not self._closed
             delay = min((0.0 if len(batch) == BATCH else q.wait() for q in waiting), default=0.0)
-        for item in batch:
-            self._handle(*item)
+        for name, payload, query, _ in batch:
+            self._handle(name, payload, query)
         if again:
             self._timer = self._loop.call_later(delay, self._drain)
 
@@ -194,7 +214,7 @@ class Intake:
         """Take no more; the queries still waiting, for the caller to drop."""
         with self._lock:
             self._closed = True
-            left = [query for q in self._queues for _, _, query in q.items if query is not None]
+            left = [query for q in self._queues for _, _, query, _ in q.items if query is not None]
             for q in self._queues:
                 q.items.clear()
         self._report()
@@ -239,6 +259,11 @@ class Bridge:
         self.accepted = 0
         self.intake = Intake(loop, self._handle, normal, estop)
         self.intake.on_drops = self._dropped
+        self.intake.on_superseded = self._superseded
+        self._malformed_lock = threading.Lock()
+        self.estop_malformed = 0  # malformed e-stops, dropped in Zenoh's callback before they took a place
+        self._malformed_held: list = [0, ""]  # those not yet logged and published, and the last one's error
+        self._malformed_window = False  # one was logged less than a second ago: the rest are summed up
         self._lanes = {"normal": normal, "estop": estop}
         in_the_last = "in the last {s:.1f} s (the last: {last})"
         self._bad_puts = Throttle(loop, "dropped {n:,} more bad puts on {key} " + in_the_last, logger=log)
@@ -396,10 +421,63 @@ class Bridge:
             def payload() -> bytes:
                 return item.payload.to_bytes() if item.payload is not None else b""
 
-            if not self.intake.offer(name, payload, item if query else None) and query:
+            engage = None
+            if name in URGENT:  # parsed here: a malformed e-stop never takes a place in the lane
+                data = payload()
+                try:
+                    engage = parse_estop(data).engage
+                except CommandError as exc:
+                    self._malformed(name, item if query else None, str(exc))
+                    return
+                payload = lambda: data  # noqa: E731
+            if not self.intake.offer(name, payload, item if query else None, engage) and query:
                 self._busy(name, item)
 
         return callback
+
+    def _malformed(self, name: str, query: zenoh.Query | None, error: str) -> None:
+        """A malformed e-stop (on a Zenoh thread): counted, a get answered; the first in a second logged."""
+        key = f"{self.prefix}/{name}"
+        doc = {"ok": False, "key": key, "error": error, "time": self._wall()}
+        if query is not None:
+            self._reply_err(query, doc)
+            self._safely(key, query.drop)
+        with self._malformed_lock:
+            self.estop_malformed += 1
+            first, self._malformed_window = not self._malformed_window, True
+            if not first:
+                self._malformed_held[0] += 1
+            self._malformed_held[1] = error
+        if first:
+            self._soon(self._malformed_first, key, doc, query is None)
+
+    def _malformed_first(self, key: str, doc: dict, put: bool) -> None:
+        """On the loop: the first malformed e-stop of a second, logged (and published for a put) as a bad command."""
+        self.rejected += 1
+        log.warning("dropped a malformed e-stop on %s: %s", key, doc["error"])
+        if put:
+            self._safely(key, self.publish, "error", doc)
+        self._loop.call_later(LOG_EVERY, self._malformed_summary, key)
+
+    def _malformed_summary(self, key: str) -> None:
+        """On the loop, a second after the first: the malformed e-stops since, in one line and one `error`."""
+        with self._malformed_lock:
+            (n, last), self._malformed_held = self._malformed_held, [0, ""]
+            self._malformed_window = n > 0  # more came: the next second is summed up too
+        if not n:
+            return
+        self.rejected += n
+        error = f"dropped {n:,} more malformed e-stops on {key} in the last {LOG_EVERY:.1f} s (the last: {last})"
+        log.warning("%s", error)
+        self._safely(key, self.publish, "error", {"ok": False, "key": key, "error": error, "time": self._wall()})
+        self._loop.call_later(LOG_EVERY, self._malformed_summary, key)
+
+    def _superseded(self, name: str, query: zenoh.Query) -> None:
+        """A clear's get that a later engage removed unhandled (on a Zenoh thread): told so."""
+        key = f"{self.prefix}/{name}"
+        error = "superseded: an e-stop engage came after this clear, before it was handled; the e-stop is engaged"
+        self._reply_err(query, {"ok": False, "key": key, "error": error, "time": self._wall()})
+        self._safely(key, query.drop)
 
     def _busy(self, name: str, query: zenoh.Query) -> None:
         """Answer a dropped get at once, on the Zenoh thread (a put gets nothing: its sender asked for none)."""

@@ -107,6 +107,8 @@ def health(d: Running) -> dict:
             "restarts": d.supervisor.restarts if d.supervisor else 0,
             "commands_rejected": d.bridge.rejected if d.bridge else 0,
             "commands_dropped": d.bridge.dropped if d.bridge else 0,
+            "estop_malformed": d.bridge.estop_malformed if d.bridge else 0,
+            "estop_superseded": d.bridge.intake.superseded if d.bridge else 0,
             "commands_clamped": d.safety.clamped,
             "commands_braked": d.safety.braked,
             "view_frames_published": d.view.published if d.view else 0,
