@@ -8,7 +8,7 @@ says how far the joint turned and whether its encoder counts with its current.
 Which way is positive for the model is a matter of how the servo is mounted, which no encoder
 can tell: dtxd's arm (and its twin, whose world the shipped models learned) has positive
 counter-clockwise seen from above, the stick towards the drum head. After each positive push
-the builder is asked whether the joint went that way (unless `--yes`); a joint that went the
+the builder, told which joint to watch, is asked whether it went that way (unless `--yes`); a joint that went the
 other way gets what to change: the servo's Drive Mode reverse bit, or the servo turned over.
 Torque is off after every pulse and on every way out (`dtxd.bringup.limp_bus`).
 """
@@ -37,8 +37,8 @@ from drivers.xm430_table import (
 )
 from dtxd.bringup import angle_of, joint_name, limp_bus
 
-TORQUE = 0.1  # N m of a pulse (--torque): a third of dtxd's 0.3 N m limit
-SECONDS = 0.3  # s of a pulse (--seconds)
+TORQUE = 0.06  # N m of a pulse (--torque): a fifth of dtxd's 0.3 N m limit
+SECONDS = 0.2  # s of a pulse (--seconds): the twin's joints turn 0.1-0.2 rad
 MAX_SECONDS = 1.0
 SETTLE = 0.3  # s watched after a pulse, torque off, while the joint coasts
 MOVED = 0.02  # rad: less than this is no motion
@@ -113,6 +113,11 @@ def jog_command(
         )
         _ask(answer)
 
+    def watch(index: int) -> None:
+        if not yes:
+            print(f"Watch {joint_name(index)}: Enter to push it", file=sys.stderr)
+            _ask(answer)
+
     def asked(index: int) -> bool | None:
         if yes:
             return None
@@ -128,6 +133,7 @@ def jog_command(
         for dxl_id in cfg.ids:
             _ready(bus, dxl_id)
         for index, dxl_id in enumerate(cfg.ids):
+            watch(index)
             jog = _jog(bus, cfg, index, dxl_id, torque, seconds, asked)
             jogs.append(jog)
             for line in jog.lines():

@@ -61,5 +61,5 @@ def mics_command(cfg: MicConfig) -> int:
         raise DriverError(f"{wanted} selects no single device of these: {exc}") from None
     for mic in mics:
         print(mic.line(mic.index == selected))
-    print(f"* = {wanted}, as the daemon opens it")
+    print(f"the daemon opens the one marked *: {wanted}")
     return 0

@@ -22,6 +22,7 @@ from dtxd.wire import clock_offset, dumps, parse_clock
 TIMEOUT = 3.0  # s to wait for the daemon's reply
 SILENCE = 1.0  # s without a sample (the daemon publishes every tick, in every mode) before asking if it is there
 WATCHED = ("control", "event/hit", "error")  # the keys `watch` shows, a line each
+# `state` gives no line of its own: its joint angles go into the next control line.
 CLOCK_EXCHANGES = 8  # queries of a daemon's clock for its offset (the least delayed one counts)
 BUSY_WAIT = 0.05  # s before asking again a daemon that answered "busy" (it refills a query each 20 ms)
 
@@ -234,14 +235,19 @@ def watch(cfg: ZenohConfig, robot: str | None, out=None, seconds: float | None =
         prefix = daemon.prefix
         # Key by key, the ones it shows: a locked config (ACL) lets a viewer subscribe to no more.
         samples: deque[tuple[str, bytes]] = deque(maxlen=256)  # the newest, if it falls behind
-        for key in WATCHED:
+        for key in (*WATCHED, "state"):
             s.declare_subscriber(f"{prefix}/{key}", lambda smp, key=key: samples.append((key, smp.payload.to_bytes())))
         end = time.monotonic() + seconds if seconds else None
         print(f"watching {prefix} (Ctrl-C to stop)", file=out, flush=True)
+        angle: list | None = None  # the newest state's joint angles
         while end is None or time.monotonic() < end:
             if samples:
                 daemon.heard()
-                line = _line(*samples.popleft())
+                key, payload = samples.popleft()
+                if key == "state":
+                    angle = _angles(payload, angle)
+                    continue
+                line = _line(key, payload, angle)
                 if line is not None:
                     print(line, file=out, flush=True)
                 continue
@@ -251,18 +257,32 @@ def watch(cfg: ZenohConfig, robot: str | None, out=None, seconds: float | None =
             time.sleep(0.01)
 
 
-def _line(key: str, payload: bytes) -> str | None:
-    """The line for a sample on `key`; None for a payload it cannot read."""
+def _angles(payload: bytes, before: list | None) -> list | None:
+    """The joint angles of a `state` sample (null ones as None); `before` for a payload it cannot read."""
+    try:
+        angle = json.loads(payload)["angle"]
+    except (ValueError, KeyError, TypeError):
+        return before
+    if angle is None:  # the servo bus in error
+        return [None, None] if before is None else [None] * len(before)
+    ok = isinstance(angle, list) and all(a is None or isinstance(a, int | float) for a in angle)
+    return angle if ok else before
+
+
+def _line(key: str, payload: bytes, angle: list | None = None) -> str | None:
+    """The line for a sample on `key`, a control line with the joint `angle`s (rad); None for one it cannot read."""
     try:
         doc = json.loads(payload)
         if key == "control":  # a null (no value: NaN on the daemon's side) shows as nan
             target = max(_values(doc["target"]), default=0.0)
             predicted = max(_values(doc.get("predicted") or []), default=math.nan)
             cmd = ", ".join(f"{_num(u):+.2f}" for u in doc["command"])
+            joints = "" if angle is None else f"  angle [{', '.join(f'{_num(a):+.2f}' for a in angle)}] rad"
             return (
                 f"tick {doc['tick']:6d} {doc['mode']:5s} target(max) {target:4.2f} predicted(max) {predicted:5.2f}"
-                f" measured {_num(doc['measured']):5.2f}  u [{cmd}] N m  compute {_num(doc['compute_ms']):5.1f} ms"
-                f"  slack {_num(doc['slack_ms']):6.1f} ms  overruns {doc['overruns']}"
+                f" measured {_num(doc['measured']):5.2f}  u [{cmd}] N m{joints}"
+                f"  compute {_num(doc['compute_ms']):5.1f} ms  slack {_num(doc['slack_ms']):6.1f} ms"
+                f"  overruns {doc['overruns']}"
             )
         if key == "event/hit":
             return f"HIT volume {doc['volume']:.2f}"
