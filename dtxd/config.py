@@ -108,6 +108,7 @@ class DaemonConfig:
     state_dir: str = ""  # where the e-stop survives restarts; empty: $STATE_DIRECTORY, else ~/.local/state/dtxd
     log_level: str = "info"  # debug, info, warning or error; --log-level overrides it
     bus_wait: float = 0.0  # s the daemon waits at start for the servo port and its servos; 0: until they come
+    rt_priority: int = 0  # SCHED_FIFO priority of the control thread and the servo bus thread; 0: off (realtime.py)
 
     def __post_init__(self) -> None:
         if not self.bus_wait >= 0:  # also refuses nan

@@ -63,6 +63,7 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "daemon.stale_frame": (0.01, 1.0, "s"),
     "daemon.stale_audio": (0.01, 1.0, "s"),
     "daemon.bus_wait": (0.0, 86400.0, "s"),
+    "daemon.rt_priority": (0, 99, ""),
     "view.rate": (0.0, 30.0, "Hz"),
 }
 # The range of the int keys that need one, as RANGES. Without a bound a 400-digit integer would

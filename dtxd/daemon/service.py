@@ -30,6 +30,7 @@ from dtxd.control.robot import Observation
 from dtxd.control.safety import EstopLatch
 from dtxd.control.task import Controller, ControlTask, TickRecord, WallClock
 from dtxd.control.timeline import Timeline, TimelineFull, make_pattern
+from dtxd.daemon import realtime
 from dtxd.daemon.bridge import Bridge
 from dtxd.daemon.buswait import START_LIMIT, Keepalive, wait_for_bus
 from dtxd.daemon.clocks import Clocks, Wall
@@ -283,6 +284,7 @@ class Daemon:
     def _control(self, halt: threading.Event, failed: list, loop: asyncio.AbstractEventLoop, stop) -> None:
         """The control thread; an exception ends the daemon (with torque off), never silently."""
         try:
+            self.scheduling = realtime.enter(self.cfg.daemon.rt_priority)
             self.task.run(stop=halt)
         except BaseException as exc:
             log.exception("the control task failed")

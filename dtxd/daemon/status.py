@@ -117,5 +117,6 @@ def health(d: Running) -> dict:
         "drivers": _drivers(d),
         "servos": _servos(d),
         "last_tick": _last_tick(d),
+        "scheduling": getattr(d, "scheduling", None),  # dtxd.daemon.realtime: None until the control thread runs
         "clock": d.clocks.status(),
     }
