@@ -24,7 +24,7 @@ from drivers.d435_config import D435Config
 from drivers.mic import MicConfig
 from drivers.xm430 import XM430Config
 from dtxd import assets
-from dtxd.dtxnet.config import BabbleConfig, ControlConfig, PlannerConfig, TrainConfig
+from dtxd.dtxnet.config import BabbleConfig, ControlConfig, PlannerConfig, TrainConfig, soft_limits_problem
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.sound import DRUM_BAND
 from dtxd.perception.task import SoundCalibration
@@ -202,10 +202,18 @@ def cross_check(cfg: Config) -> None:
         raise ValueError(f"babble.theta_min and theta_max need one value per servo of xm430.ids ({motors})")
     if not all(lo < hi for lo, hi in zip(b.theta_min, b.theta_max, strict=True)):
         raise ValueError(f"babble.theta_min {b.theta_min} must be below babble.theta_max {b.theta_max}")
+    if problem := soft_limits_problem(b.theta_min, b.theta_max, "babble"):
+        raise ValueError(problem)
     if cfg.control.u_min >= cfg.control.u_max or cfg.babble.u_min >= cfg.babble.u_max:
         raise ValueError("u_min must be below u_max in [control] and [babble]")
     if cfg.planner.ready_pose and len(cfg.planner.ready_pose) != motors:
         raise ValueError(f"planner.ready_pose needs one angle per servo of xm430.ids ({motors}), or none")
+    for i, angle in enumerate(cfg.planner.ready_pose):
+        if not b.theta_min[i] <= angle <= b.theta_max[i]:
+            raise ValueError(
+                f"planner.ready_pose[{i}] = {angle:g} rad is outside the soft limits"
+                f" [babble.theta_min[{i}], babble.theta_max[{i}]] = [{b.theta_min[i]:g}, {b.theta_max[i]:g}] rad"
+            )
     _check_window(cfg.sound, cfg.mic)
 
 

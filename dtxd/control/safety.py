@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.xm430 import TORQUE_CEILING
+from dtxd.dtxnet.config import PHYSICAL_MAX, PHYSICAL_MIN, soft_limits_problem
 
 log = logging.getLogger(__name__)
 
@@ -34,13 +35,13 @@ class SafetyConfig:
     whip_reach: float = 0.6  # rad: ... while that joint is this near the limit it heads for
     period: float = 1.0 / 15.0  # s, the control period
     safe_torque: float = 0.0  # N m held in safe mode (stale sensors)
-    # rad: the joints' physical range, wider than the soft limits: the hard stops (the twin's are
-    # sim.params.WorldParams' shoulder_range +-1.8 and elbow_range +-2.3 rad, the arm's) plus 0.2
-    # rad for the stops' give. No joint of the arm can read outside it: an angle there is a wrong
-    # [xm430] zero_position, a servo's Homing Offset or an encoder fault, and the task stops the
-    # arm (zero torque, mode error) while any joint reads there.
-    physical_min: tuple[float, ...] = (-2.0, -2.5)
-    physical_max: tuple[float, ...] = (2.0, 2.5)
+    # rad: the joints' physical range, wider than the soft limits (dtxd.dtxnet.config: the hard
+    # stops plus 0.2 rad for their give; the soft limits lie SOFT_MARGIN inside it). No joint of
+    # the arm can read outside it: an angle there is a wrong [xm430] zero_position, a servo's
+    # Homing Offset or an encoder fault, and the task stops the arm (zero torque, mode error)
+    # while any joint reads there.
+    physical_min: tuple[float, ...] = PHYSICAL_MIN
+    physical_max: tuple[float, ...] = PHYSICAL_MAX
 
     def __post_init__(self) -> None:
         if not 0 < self.torque_limit <= TORQUE_CEILING:
@@ -50,6 +51,8 @@ class SafetyConfig:
         lo, hi = self.physical_min, self.physical_max
         if len(lo) != len(hi) or not all(a < b for a, b in zip(lo, hi, strict=True)):  # also refuses nan
             raise ValueError(f"physical_min {lo} must be below physical_max {hi}, one angle per joint")
+        if problem := soft_limits_problem(self.theta_min, self.theta_max, "safety", (lo, hi)):
+            raise ValueError(problem)
 
     @classmethod
     def of(cls, cfg) -> SafetyConfig:

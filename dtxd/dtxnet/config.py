@@ -6,6 +6,36 @@ from dataclasses import dataclass
 
 from dtxd.perception.task import ALPHA
 
+# rad: the joints' physical range, shoulder and elbow: the arm's hard stops (the twin's are
+# sim.params.WorldParams' shoulder_range +-1.8 and elbow_range +-2.3 rad) plus 0.2 rad for the
+# stops' give. No joint can read outside it (dtxd.control.safety stops the arm if one does).
+PHYSICAL_MIN, PHYSICAL_MAX = (-2.0, -2.5), (2.0, 2.5)
+# rad the soft limits must stay inside the physical range: 0.05 rad inside the hard stops, so
+# that no soft limit lies at or beyond a stop (issue 33: +-3.1 rad let the shoulder rest on its
+# stop in `run`, with an excursion of 0 reported). `dtxd servo range` writes its margin (0.1 rad)
+# inside the range a hand sweeps, which reaches a little past the stops (their give).
+SOFT_MARGIN = 0.25
+
+
+def soft_limits_problem(
+    theta_min: tuple[float, ...],
+    theta_max: tuple[float, ...],
+    where: str,
+    physical: tuple[tuple[float, ...], tuple[float, ...]] = (PHYSICAL_MIN, PHYSICAL_MAX),
+) -> str:
+    """Why soft limits lie outside the physical range less SOFT_MARGIN ('' when they are inside), naming the key."""
+    for i, (lo, hi, floor, ceiling) in enumerate(zip(theta_min, theta_max, *physical, strict=False)):
+        inside = (floor + SOFT_MARGIN, ceiling - SOFT_MARGIN)
+        for key, value in (("theta_min", lo), ("theta_max", hi)):
+            if not inside[0] <= value <= inside[1]:
+                joint = ("shoulder", "elbow")[i] if i < 2 else f"joint {i}"
+                return (
+                    f"{where}.{key}[{i}] = {value:g} rad is outside the {joint}'s physical range"
+                    f" [{floor:g}, {ceiling:g}] rad less {SOFT_MARGIN:g} rad: it must be in"
+                    f" [{inside[0]:g}, {inside[1]:g}] rad (beyond, the arm rests on its hard stop in run)"
+                )
+    return ""
+
 
 @dataclass(frozen=True)
 class BabbleConfig:
