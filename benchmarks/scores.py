@@ -18,6 +18,7 @@ summary in benchmarks/results.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -29,7 +30,7 @@ import numpy as np
 
 from dtxd import assets
 from dtxd.clients.score import read_score
-from dtxd.config import Config
+from dtxd.config import Config, load
 from dtxd.experiments.evaluate import evaluate, summarise
 from dtxd.experiments.oracle import OracleConfig
 from dtxd.experiments.score_targets import LEAD
@@ -54,11 +55,23 @@ def add_arguments(p: argparse._ActionsContainer) -> None:
     p.add_argument("--volume", metavar="LOW:HIGH", help="o of velocities 1 and 127 (play's 0.4:1.6)")
     p.add_argument("--oracle-samples", type=int, default=OracleConfig().samples, help="rollouts a tick")
     p.add_argument("--report", type=Path, help=f"folder of the table and plots (default {REPORT})")
+    p.add_argument("--config", type=Path, help="a dtxd config file (TOML) for the runs, e.g. [planner] (default none)")
 
 
 def options(args: argparse.Namespace) -> dict:
     """run()'s keywords from the parsed command line."""
-    names = ("seed", "seeds", "minutes", "scores", "controllers", "jobs", "volume", "oracle_samples", "report")
+    names = (
+        "seed",
+        "seeds",
+        "minutes",
+        "scores",
+        "controllers",
+        "jobs",
+        "volume",
+        "oracle_samples",
+        "report",
+        "config",
+    )
     return {k: getattr(args, k) for k in names}
 
 
@@ -86,6 +99,7 @@ def run(
     volume: str | None = None,
     oracle_samples: int | None = None,
     report: Path | None = None,
+    config: Path | None = None,
 ) -> dict:
     """Every controller on every score; `--quick`: 3 s a run, the report in a temporary folder unless given."""
     names = controllers.split(",") if controllers else list(CONTROLLERS)
@@ -96,7 +110,8 @@ def run(
     paths = suite(scores)
     seed_list = list(range(seed, seed + seeds))
     oracle = OracleConfig(samples=oracle_samples or OracleConfig().samples, seed=seed)
-    cfg = Config()  # the shipped default under the default planner, as `dtxd run` runs it
+    # the shipped default under the default planner, as `dtxd run` runs it; or as a config file sets it
+    cfg = load(config) if config is not None else Config()
     with tempfile.TemporaryDirectory() as scratch:
         folder = report or (Path(scratch) / "report" if quick else REPORT)
         folder.mkdir(parents=True, exist_ok=True)
@@ -131,7 +146,10 @@ def run(
             print(f"scores [{i}/{len(paths)}] {path.stem}: {_line(per_score[-1])}", file=sys.stderr, flush=True)
         wall = time.monotonic() - started
         doc = {
-            "command": _command(seed, seeds, minutes, scores, controllers, jobs, volume, oracle.samples),
+            "command": _command(seed, seeds, minutes, scores, controllers, jobs, volume, oracle.samples, config),
+            "config": str(config) if config is not None else None,
+            "planner": dataclasses.asdict(cfg.planner),  # the default's ([planner]; the paper's types run theirs)
+            "control": dataclasses.asdict(cfg.control),
             "controllers": names,
             "seeds": seed_list,
             "minutes": minutes,  # None: each score's length
@@ -225,13 +243,14 @@ def table(doc: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _command(seed, seeds, minutes, scores, controllers, jobs, volume, samples) -> str:
+def _command(seed, seeds, minutes, scores, controllers, jobs, volume, samples, config=None) -> str:
     parts = ["./dev bench scores", f"--seed {seed}", f"--seeds {seeds}"]
     parts += [f"--minutes {minutes:g}"] if minutes is not None else []
     parts += [f"--scores {scores}"] if scores else []
     parts += [f"--controllers {controllers}"] if controllers else []
     parts += [f"--jobs {jobs}"] + ([f"--volume {volume}"] if volume else [])
     parts += [f"--oracle-samples {samples}"] if samples != OracleConfig().samples else []
+    parts += [f"--config {config}"] if config is not None else []
     return " ".join(parts)
 
 

@@ -220,3 +220,16 @@ def test_the_score_bench_runs_every_controller_on_a_tiny_setting(tmp_path: Path)
     assert (report / "rock.png").stat().st_size > 10_000
     runs = json.loads((report / "scores.json").read_text())["runs"]
     assert len(runs) == 8 and {r["start"]["offset_s"] for r in runs} == {0.0, 21.6}  # seed 1: bar 10 of 16
+
+
+def test_the_score_bench_runs_the_default_under_a_config_file_and_keeps_its_planner(tmp_path: Path) -> None:
+    from benchmarks.__main__ import main
+
+    config = tmp_path / "quiet.toml"
+    config.write_text("[planner]\nquiet = 1.0\n\n[control]\nT_control = 10\n")
+    out, report = tmp_path / "results.json", tmp_path / "report"
+    args = ["scores", "--quick", "--scores", "rock", "--controllers", "default", "--config", str(config)]
+    assert main([*args, "--report", str(report), "--out", str(out)]) == 0
+    doc = json.loads((report / "scores.json").read_text())
+    assert doc["planner"]["quiet"] == 1.0 and doc["control"]["T_control"] == 10 and doc["config"] == str(config)
+    assert f"--config {config}" in doc["command"] and [r["controller"] for r in doc["runs"]] == ["default"]
