@@ -157,6 +157,9 @@ class Counters:
     listener_errors: int = 0
 
 
+HOLDING = "holding still after the e-stop was cleared, until a new command (target or pattern)"
+
+
 @dataclass
 class ControlTask:
     """One controller on one robot at `rate` Hz; see the module docstring."""
@@ -186,6 +189,10 @@ class ControlTask:
         self._range_error = ""  # why this tick's angles are outside the physical range, '' when inside
         self._range_joints: tuple[int, ...] = ()  # the joints outside it, and its wording for them
         self._range_reason = ""
+        # After the e-stop's clear, until a new command: the e-stop's hold (zero torque, braked),
+        # in mode run. ISO 13850: a reset must not start motion (the ready pose pulled the arm
+        # back at 5.4 rad/s). Set and cleared by the daemon.
+        self.holding = False
 
     def run(self, ticks: int | None = None, stop: threading.Event | None = None) -> None:
         """Tick until `ticks` have run or `stop` is set."""
@@ -258,6 +265,9 @@ class ControlTask:
         elif self._model_error:
             self._set_mode("error", self._model_error)
             self.counters.error_ticks += 1
+            u = self._filter(hold, obs)
+        elif self.holding:
+            self._set_mode("run", HOLDING)
             u = self._filter(hold, obs)
         else:
             self._set_mode("run")

@@ -87,6 +87,9 @@ class Daemon:
         self.safety = safety_for(cfg, self.trained, EstopLatch(estop_path(cfg, self.robot)))
         self.timeline = Timeline()
         start = cfg.daemon.pattern if cfg.daemon.pattern != "auto" else ("constant" if sim else "off")
+        if self.safety.estopped and start != "off":  # latched: its clear must not start the pattern (ISO 13850)
+            log.warning("pattern %s not started: the e-stop is engaged; set one after clearing it", start)
+            start = "off"
         self.pattern = make_pattern(start, self.trained.rate, seed)
         self.task: ControlTask | None = None
         self.supervisor: Supervisor | None = None
@@ -133,6 +136,8 @@ class Daemon:
     # -- commands (on the event loop) ------------------------------------------------------
     def on_target(self, payload: bytes) -> dict:
         hits = parse_target(payload, now_wall=self.wall(), offset=self.clocks.offset)
+        self._refuse_while_estopped("targets")
+        self._resume()
         try:
             self.timeline.schedule(hits)
         except TimelineFull as exc:
@@ -152,6 +157,9 @@ class Daemon:
 
     def on_pattern(self, payload: bytes) -> dict:
         cmd = parse_pattern(payload)
+        if cmd.pattern != "off":
+            self._refuse_while_estopped(f"pattern {cmd.pattern}")
+            self._resume()
         self.pattern = make_pattern(cmd.pattern, self.trained.rate, cmd.seed)
         if self.task is not None:
             self.task.pattern = self.pattern
@@ -173,13 +181,37 @@ class Daemon:
             if not cmd.engage:
                 raise CommandError(f"cannot clear the e-stop, it stays engaged: {latch.error}") from None
             return self._engaged_in_memory(latch.error)
-        cleared = self.timeline.clear_asked(time.monotonic()) if cmd.engage else 0
+        cleared = self._halt_motion()  # engaged: nothing moves after it; cleared: nothing left to move at once
+        if not cmd.engage and self.task is not None:
+            self.task.holding = True  # still until a new command
         self._say("cmd/estop", logging.WARNING, "e-stop ENGAGED: torque off" if cmd.engage else "e-stop cleared")
         reply = {"estop": cmd.engage, "persisted": latch.path is not None, "file": str(latch.path or "")}
         return reply | ({"cleared": cleared} if cmd.engage else {})
 
-    def _engaged_in_memory(self, error: str) -> dict:
+    def _refuse_while_estopped(self, what: str) -> None:
+        """CommandError while the e-stop is engaged: whatever was sent then would start the arm at the clear."""
+        if self.safety.estopped:
+            raise CommandError(f"the e-stop is engaged: {what} refused; clear it first (`dtxd estop --clear`)")
+
+    def _resume(self) -> None:
+        """A new command after the e-stop's clear: the arm moves again."""
+        if self.task is not None:
+            self.task.holding = False
+
+    def _halt_motion(self) -> int:
+        """The pattern off and the schedule empty, the clients' and the pattern's (ISO 13850: a clear
+        of the e-stop must not start motion by itself); how many of the clients' hits went."""
+        if self.pattern.name != "off":
+            log.warning("pattern %s stopped by the e-stop: set one again after clearing it", self.pattern.name)
+            self.pattern = make_pattern("off", self.trained.rate)
+            if self.task is not None:
+                self.task.pattern = self.pattern
         cleared = self.timeline.clear_asked(time.monotonic())
+        self.timeline.clear()  # the pattern's hits too
+        return cleared
+
+    def _engaged_in_memory(self, error: str) -> dict:
+        cleared = self._halt_motion()
         self._say("cmd/estop", logging.ERROR, f"e-stop ENGAGED: torque off, but in memory only: {error}")
         self._publish_error("estop", f"e-stop engaged in memory only (a restart would release it): {error}")
         file = str(self.safety.latch.path)
@@ -315,6 +347,8 @@ class Daemon:
             self._loop.call_soon_threadsafe(self._say_mode, mode, reason)
 
     def _say_mode(self, mode: str, reason: str) -> None:
+        if mode == "estop":  # also when the task engaged it (torque turned off under it)
+            self._halt_motion()
         if self._modes is None or self._modes.allow("mode", f"{mode}{': ' + reason if reason else ''}"):
             log_mode(mode, reason)
 
