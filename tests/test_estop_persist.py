@@ -55,10 +55,14 @@ def test_a_latch_that_never_existed_is_clear_and_a_malformed_one_engaged(tmp_pat
 
 @pytest.fixture
 def blocked_daemon(tmp_path: Path):
-    """A daemon whose state_dir lies under a regular file: its latch can be neither read nor written."""
-    (tmp_path / "afile").write_text("not a directory\n")
+    """A daemon whose latch is a folder: it can be neither read nor written.
+
+    (A state_dir under a regular file is refused at start now, as [daemon] record is: issue 33;
+    tests/test_state_dir.py.)
+    """
+    (tmp_path / "state" / "estop-sim.json").mkdir(parents=True)
     zcfg = ZenohConfig(listen=(f"tcp/127.0.0.1:{free_port()}",))
-    daemon_cfg = DaemonConfig(pattern="constant", state_dir=str(tmp_path / "afile" / "state"))
+    daemon_cfg = DaemonConfig(pattern="constant", state_dir=str(tmp_path / "state"))
     cfg = dataclasses.replace(Config(), daemon=daemon_cfg, zenoh=zcfg)
     with running_in_thread(Daemon(cfg, sim=True, seed=4)) as d:
         yield d
@@ -75,7 +79,7 @@ def test_a_daemon_that_cannot_keep_its_estop_says_so_and_never_releases_the_arm(
         assert wait_subscribed(d.bridge, "error")  # else an error published before it is lost
         reply = request(zcfg, "sim", "cmd/estop", {"estop": True})
         assert reply["ok"] and reply["estop"] is True and reply["persisted"] is False
-        assert "Not a directory" in reply["error"]
+        assert "Is a directory" in reply["error"]
         assert wait_for(lambda: any(e.get("source") == "estop" and "memory only" in e["error"] for e in errors), 5)
         with pytest.raises(ClientError, match="cannot clear the e-stop, it stays engaged"):
             request(zcfg, "sim", "cmd/estop", {"estop": False})

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from dtxd.config import check_writable, state_dir
 from dtxd.control.build import baseline_policy, build_task, driver_robot, dtxnet_policy, safety_for
 from dtxd.control.devices import Devices, Supervisor, camera_for, open_devices, wait_for_sensors
 from dtxd.control.recorder import Recorder
@@ -70,6 +71,9 @@ class Daemon:
         # The daemon's wall clock for commands and telemetry (the twin's may be shifted), and the senders' offsets.
         self.wall = Wall(clock_offset)
         self.clocks = Clocks(self.wall, self._ask)
+        # Before anything is armed, as [daemon] record is: a latch that cannot be written would
+        # arm the daemon with an e-stop that a crash and a restart lose (issue 33).
+        check_writable(state_dir(cfg), "[daemon] state_dir" + ("" if cfg.daemon.state_dir else " (empty: the default)"))
         default_robot = type(cfg.robot)().id
         self.robot = "sim" if sim and cfg.robot.id == default_robot else cfg.robot.id
         if controller is None:
