@@ -195,8 +195,9 @@ def _pulse(bus: SetupBus, cfg: XM430Config, dxl_id: int, torque: float, seconds:
             time.sleep(0.005)
 
     try:
+        # First: a Bus Watchdog that expired (the daemon's, when it stopped) refuses every goal until cleared.
+        bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, 0)
         bus.write(dxl_id, ADDR_GOAL_CURRENT, 2, 0)
-        bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, 0)  # clears an expired one
         bus.write(dxl_id, ADDR_BUS_WATCHDOG, 1, WATCHDOG)
         bus.write(dxl_id, ADDR_TORQUE_ENABLE, 1, 1)
         bus.write(dxl_id, ADDR_GOAL_CURRENT, 2, goal)

@@ -3,8 +3,8 @@
 `dtxd twin DIR` runs the world and serves a servo pty, an ALSA microphone and the camera's
 frames on a socket, in a process of its own. Every step after it is the builder's command as
 docs/install.md gives it, with plain `dtxd` (no `--sim`) and a config that names only those
-addresses: servo setup, zero, a refused start without a background, background capture,
-collect, calibrate, train, and runs of the shipped default (with the camera served but not
+addresses: servo setup, zero, a direction check (jog), range capture, a refused start without a background,
+background capture, collect, calibrate, train, and runs of the shipped default (with the camera served but not
 needed) and of the freshly trained 3+ (from the captured background), with e-stop and play.
 """
 
@@ -147,9 +147,30 @@ def test_the_robots_start_up_runs_end_to_end_against_a_twin_that_serves_only_add
     print(f"shipped default on the twin robot: {line}, F1 {f1:.2f}")
     assert f1 >= 0.9, line
 
-    # A model that sees images refuses to start without the robot's own background, naming the command.
+    # The builder's own robot from here on: a config of its own (the shipped default keeps the shipped one).
     own = robot.folder / "own.toml"
     own.write_text(robot.config.read_text())
+
+    # Direction check: a small pulse each way on each joint, torque off after each.
+    r = robot.dtxd("servo", "jog", "--yes", config=own)
+    assert r.returncode == 0, r.stderr
+    # Range capture: torque off, the builder's hands take each joint to its stops; the soft limits
+    # the babbling and the safety layer use are what it saw, less the margin.
+    ranging = subprocess.Popen(
+        [*DTXD, "--config", str(own), "servo", "range", "--seconds", "14"],
+        env=robot.env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(2.0)  # it has the bus: the builder starts moving the arm
+    assert robot.dtxd("twin", str(robot.folder / "twin"), "--sweep").returncode == 0
+    _, err = ranging.communicate(timeout=60)
+    assert ranging.returncode == 0, err
+    babble = tomllib.loads(own.read_text())["babble"]
+    assert all(lo < -1.0 and hi > 1.0 for lo, hi in zip(babble["theta_min"], babble["theta_max"], strict=True)), babble
+
+    # A model that sees images refuses to start without the robot's own background, naming the command.
     r = robot.dtxd("collect", "--steps", "450", "--out", str(robot.folder / "babble.zarr"), config=own)
     assert r.returncode == 69 and background.COMMAND in r.stderr, r.stderr
 
