@@ -63,7 +63,6 @@ RANGES: dict[str, tuple[float, float, str]] = {
     "daemon.stale_frame": (0.01, 1.0, "s"),
     "daemon.stale_audio": (0.01, 1.0, "s"),
     "daemon.bus_wait": (0.0, 86400.0, "s"),
-    "daemon.rt_priority": (0, 99, ""),
     "view.rate": (0.0, 30.0, "Hz"),
 }
 # The range of the int keys that need one, as RANGES. Without a bound a 400-digit integer would
@@ -75,6 +74,7 @@ INT_RANGES: dict[str, tuple[int, int, str]] = {
     "xm430.ids": (0, 252, ""),
     "xm430.retries": (0, 10, ""),
     "planner.tolerance": (0, 2, "ticks"),
+    "daemon.rt_priority": (0, 99, "(SCHED_FIFO)"),
     "d435.width": (16, 1920, "px"),
     "d435.height": (16, 1080, "px"),
     "d435.fps": (1, 90, "frames/s"),
