@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 
-from drivers.xm430 import XM430Config, XM430Driver
-from sim.dxl_bus import DxlBusTwin
-from sim.rig import BusPhysics
-from sim.world import World
+from dtxd.drivers.xm430 import XM430Config, XM430Driver
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.rig import BusPhysics
+from dtxd.sim.world import World
 
 CYCLES = 2000
 QUICK_CYCLES = 50

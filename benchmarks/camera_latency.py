@@ -7,12 +7,12 @@ import time
 
 import numpy as np
 
-from drivers.base import Sample
-from drivers.d435 import D435Driver
 from dtxd.control.babble import RandomTorque
+from dtxd.drivers.base import Sample
+from dtxd.drivers.d435 import D435Driver
 from dtxd.dtxnet.config import BabbleConfig
-from sim.rs_twin import RealSenseTwin
-from sim.world import World
+from dtxd.sim.rs_twin import RealSenseTwin
+from dtxd.sim.world import World
 
 FRAMES = 300  # 20 s of 15 Hz frames
 QUICK_FRAMES = 20  # a smoke run, for the tests

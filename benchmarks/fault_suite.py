@@ -33,9 +33,9 @@ from dtxd.control.timeline import MAX_PENDING
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
 from dtxd.dataset import open_run
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.dxl_reader import RawReader
 from dtxd.transport import session_config
-from sim.dxl_bus import DxlBusTwin
-from sim.dxl_reader import RawReader
 
 PORT = 27447
 
@@ -317,7 +317,7 @@ def _sigkill_watchdog() -> bool:
 
 _ARM = """
 import time
-from drivers.xm430 import XM430Config, XM430Driver
+from dtxd.drivers.xm430 import XM430Config, XM430Driver
 d = XM430Driver(XM430Config(port={port!r}))
 d.configure(); d.activate()
 import numpy as np

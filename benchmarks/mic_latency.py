@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 
-from drivers.base import Sample
-from drivers.mic import MicConfig, MicDriver
-from sim.mic_twin import MicTwin
+from dtxd.drivers.base import Sample
+from dtxd.drivers.mic import MicConfig, MicDriver
+from dtxd.sim.mic_twin import MicTwin
 
 BLOCKS = 1000  # 10 s of 10 ms blocks
 QUICK_BLOCKS = 50  # a smoke run, for the tests

@@ -21,9 +21,9 @@ import numpy as np
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, PacketHandler, PortHandler
 
 from benchmarks.machine import cpu_burners
-from sim.dxl_bus import DxlBusTwin
-from sim.rig import BusPhysics, run_paced
-from sim.world import World
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.rig import BusPhysics, run_paced
+from dtxd.sim.world import World
 
 READS, QUICK_READS = 4000, 300
 ADDR, LENGTH = 64, 72  # what dtxd's cycle reads: Torque Enable .. Present Position

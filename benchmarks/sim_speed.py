@@ -8,7 +8,7 @@ import numpy as np
 
 from dtxd.control.babble import RandomTorque
 from dtxd.dtxnet.config import BabbleConfig
-from sim.world import World
+from dtxd.sim.world import World
 
 PERIODS = 1500  # 100 s of simulated babbling
 QUICK_PERIODS = 30  # a smoke run, for the tests

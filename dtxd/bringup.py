@@ -21,12 +21,12 @@ from pathlib import Path
 
 import tomlkit
 
-from drivers.base import DeviceNotFound, DriverError
-from drivers.xm430 import XM430Config
-from drivers.xm430_port import SCAN_BAUDRATES
-from drivers.xm430_setup import ZERO_READING, SetupBus, check_baudrate, setup, zero
-from drivers.xm430_table import ADDR_TORQUE_ENABLE, PULSES_PER_REV
 from dtxd.config import ConfigError
+from dtxd.drivers.base import DeviceNotFound, DriverError
+from dtxd.drivers.xm430 import XM430Config
+from dtxd.drivers.xm430_port import SCAN_BAUDRATES
+from dtxd.drivers.xm430_setup import ZERO_READING, SetupBus, check_baudrate, setup, zero
+from dtxd.drivers.xm430_table import ADDR_TORQUE_ENABLE, PULSES_PER_REV
 
 JOINTS = ("shoulder", "elbow")  # the joints of [xm430] ids, in order
 # Servos that share an ID (factory-new XM430s are all ID 1, 57600 bit/s) answer at once: their

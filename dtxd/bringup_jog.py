@@ -21,10 +21,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from drivers.base import DriverError, HardwareFault
-from drivers.xm430 import XM430Config
-from drivers.xm430_setup import SetupBus
-from drivers.xm430_table import (
+from dtxd.bringup import angle_of, joint_name, limp_bus
+from dtxd.drivers.base import DriverError, HardwareFault
+from dtxd.drivers.xm430 import XM430Config
+from dtxd.drivers.xm430_setup import SetupBus
+from dtxd.drivers.xm430_table import (
     ADDR_BUS_WATCHDOG,
     ADDR_DRIVE_MODE,
     ADDR_GOAL_CURRENT,
@@ -35,7 +36,6 @@ from drivers.xm430_table import (
     MODE_CURRENT,
     hardware_error_meaning,
 )
-from dtxd.bringup import angle_of, joint_name, limp_bus
 
 TORQUE = 0.06  # N m of a pulse (--torque): a fifth of dtxd's 0.3 N m limit
 SECONDS = 0.2  # s of a pulse (--seconds): the twin's joints turn 0.1-0.2 rad

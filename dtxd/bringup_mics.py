@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers.base import DeviceNotFound, DriverError
-from drivers.mic import MicConfig, MicDriver
+from dtxd.drivers.base import DeviceNotFound, DriverError
+from dtxd.drivers.mic import MicConfig, MicDriver
 
 
 @dataclass(frozen=True)

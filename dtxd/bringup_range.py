@@ -19,10 +19,10 @@ from pathlib import Path
 
 import tomlkit
 
-from drivers.xm430_table import ADDR_PRESENT_POSITION
 from dtxd.bringup import angle_of, joint_name, limp_bus, store_keys
 from dtxd.config import Config
 from dtxd.control.safety import SafetyConfig
+from dtxd.drivers.xm430_table import ADDR_PRESENT_POSITION
 
 MARGIN = 0.1  # rad kept inside each limit seen (--margin)
 MAX_MARGIN = 0.5  # rad: a larger --margin is refused

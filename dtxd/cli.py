@@ -300,7 +300,7 @@ EXIT_CODES = (
     ("dtxd.dataset", "DatasetError", EX_DATAERR),
     ("dtxd.dtxnet.checkpoint", "CheckpointError", EX_DATAERR),
     ("dtxd.clients.score", "ScoreError", EX_DATAERR),
-    ("drivers.base", "DriverError", EX_UNAVAILABLE),
+    ("dtxd.drivers.base", "DriverError", EX_UNAVAILABLE),
     ("dtxd.transport", "BridgeError", EX_UNAVAILABLE),
     ("dtxd.clients.client", "CommandRefused", EX_DATAERR),
     ("dtxd.clients.client", "ClientError", EX_UNAVAILABLE),
@@ -664,8 +664,8 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _scan(args: argparse.Namespace) -> int:
-    from drivers.base import DeviceNotFound
-    from drivers.xm430_port import SCAN_BAUDRATES, list_serial_ports, scan
+    from dtxd.drivers.base import DeviceNotFound
+    from dtxd.drivers.xm430_port import SCAN_BAUDRATES, list_serial_ports, scan
 
     ports = args.port or list_serial_ports()
     if not ports:
@@ -706,8 +706,8 @@ def _mics(args: argparse.Namespace) -> int:
 
 
 def _cameras(args: argparse.Namespace) -> int:
-    from drivers.base import DeviceNotFound
-    from drivers.cameras import list_cameras
+    from dtxd.drivers.base import DeviceNotFound
+    from dtxd.drivers.cameras import list_cameras
 
     cameras = list_cameras()
     if not cameras:
@@ -718,8 +718,8 @@ def _cameras(args: argparse.Namespace) -> int:
 
 
 def _camera(args: argparse.Namespace) -> int:
-    from drivers.base import DriverError
     from dtxd.control import background
+    from dtxd.drivers.base import DriverError
 
     cfg = _load_config(args)
     if not 1 <= args.frames <= 300:
@@ -744,7 +744,7 @@ def _camera(args: argparse.Namespace) -> int:
 
 
 def _twin(args: argparse.Namespace) -> int:
-    from sim import robot
+    from dtxd.sim import robot
 
     return robot.main(args.twin_args)
 

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import tomlkit
 
-from drivers.d435_config import D435Config
-from drivers.mic import MicConfig
-from drivers.xm430 import XM430Config
 from dtxd import assets
+from dtxd.drivers.d435_config import D435Config
+from dtxd.drivers.mic import MicConfig
+from dtxd.drivers.xm430 import XM430Config
 from dtxd.dtxnet.config import BabbleConfig, ControlConfig, PlannerConfig, TrainConfig, soft_limits_problem
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.sound import DRUM_BAND

@@ -13,7 +13,7 @@ import re
 import types
 import typing
 
-from drivers.xm430 import CURRENT_UNIT_RANGE, TORQUE_CEILING, TORQUE_CONSTANT_RANGE
+from dtxd.drivers.xm430 import CURRENT_UNIT_RANGE, TORQUE_CEILING, TORQUE_CONSTANT_RANGE
 
 
 class ConfigError(ValueError):

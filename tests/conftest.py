@@ -28,7 +28,7 @@ from dtxd.dtxnet.train import TrainConfig, train
 from dtxd.offline.collect import collect
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import calibrate
-from sim.world import World
+from dtxd.sim.world import World
 from tests.support import cores
 from tests.support.loopback import wait_for
 

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from drivers.base import DeviceNotFound
-from drivers.xm430 import XM430Config
 from dtxd.config import ZenohConfig
 from dtxd.daemon.buswait import Keepalive, probe, wait_for_bus
+from dtxd.drivers.base import DeviceNotFound
+from dtxd.drivers.xm430 import XM430Config
 from tests.support.loopback import free_port, wait_for
 from tests.support.notify import Notifications
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.base import Sample
 from dtxd.control.cache import ClockMap, StateCache
+from dtxd.drivers.base import Sample
 
 
 def _arrivals(seconds: float, offset: float, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

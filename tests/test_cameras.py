@@ -5,8 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from drivers.cameras import list_cameras
-from sim.rs_twin import D435_PRODUCT_ID, TWIN_FIRMWARE, TWIN_SERIAL, TWIN_USB, RealSenseTwin
+from dtxd.drivers.cameras import list_cameras
+from dtxd.sim.rs_twin import D435_PRODUCT_ID, TWIN_FIRMWARE, TWIN_SERIAL, TWIN_USB, RealSenseTwin
 
 
 def test_the_twin_is_listed_with_its_serial_firmware_and_usb_type() -> None:

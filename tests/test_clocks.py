@@ -17,7 +17,6 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from drivers.d435_config import D435Config
 from dtxd.cli import main
 from dtxd.clients.client import ClientError, clock_of, request, status_all
 from dtxd.clients.play import ClockServer
@@ -27,6 +26,7 @@ from dtxd.daemon.bridge import CLOCK_BURST
 from dtxd.daemon.clocks import Wall
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
+from dtxd.drivers.d435_config import D435Config
 from dtxd.transport import session_config
 from dtxd.wire import clock_offset, dumps
 from tests.support.loopback import free_port, wait_for

@@ -29,7 +29,7 @@ def test_a_failing_listener_is_counted_and_control_goes_on(world) -> None:
 
 def _band_peaks(delay: float, ticks: int, seed: int = 3) -> list[float]:
     """v per tick of the babbling walk on a fresh world, hearing the drum `delay` s late."""
-    from sim.world import World
+    from dtxd.sim.world import World
 
     world = World(seed=seed)
     try:

@@ -10,9 +10,9 @@ import numpy as np
 import pyrealsense2 as rs
 import pytest
 
-from drivers.base import DeviceNotFound, DriverError, LifecycleError, Sample, State
-from drivers.d435 import ColorFrame, D435Config, D435Driver
-from sim.rs_twin import TWIN_SERIAL, RealSenseTwin
+from dtxd.drivers.base import DeviceNotFound, DriverError, LifecycleError, Sample, State
+from dtxd.drivers.d435 import ColorFrame, D435Config, D435Driver
+from dtxd.sim.rs_twin import TWIN_SERIAL, RealSenseTwin
 from tests.support.loopback import wait_for
 
 WAIT = 2.0  # s, longest wait for frames to reach a listener

@@ -10,7 +10,7 @@ import numpy as np
 
 from dtxd.cli import main
 from dtxd.experiments.demo import STRIKE_TORQUES, run_demo
-from sim.world import World
+from dtxd.sim.world import World
 
 
 def test_each_strike_is_louder_than_the_last() -> None:

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from sim import dxl_protocol as p
-from sim.dxl_bus import DxlBusTwin
+from dtxd.sim import dxl_protocol as p
+from dtxd.sim.dxl_bus import DxlBusTwin
 
 
 @pytest.mark.parametrize(

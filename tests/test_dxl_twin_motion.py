@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead
 
-from sim.dxl_profile import ACC_UNIT, VEL_UNIT
+from dtxd.sim.dxl_profile import ACC_UNIT, VEL_UNIT
 from tests.support.dxl_sdk import pulses, read, run_for, twin_rig, write
 
 MODE, DRIVE_MODE, SHUTDOWN, TORQUE, HW_ERROR = 11, 10, 63, 64, 70

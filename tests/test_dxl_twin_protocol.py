@@ -19,7 +19,7 @@ from dynamixel_sdk import (
     GroupSyncRead,
 )
 
-from drivers.xm430_port import SCAN_BAUDRATES, scan
+from dtxd.drivers.xm430_port import SCAN_BAUDRATES, scan
 from tests.support.dxl_sdk import pulses, read, twin_rig, write
 
 ADDR_BAUD, ADDR_MODE, ADDR_TORQUE, ADDR_LED, ADDR_HW_ERROR = 8, 11, 64, 65, 70

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.dxl_bus import DxlBusTwin
+from dtxd.sim.dxl_bus import DxlBusTwin
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT = """

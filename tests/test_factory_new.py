@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_SUCCESS, PacketHandler, PortHandler
 
-from drivers.xm430 import XM430Driver
 from dtxd.config import load
-from sim.dxl_bus import DxlBusTwin
+from dtxd.drivers.xm430 import XM430Driver
+from dtxd.sim.dxl_bus import DxlBusTwin
 from tests.support.dxl_sdk import read, write
 from tests.support.twin_robot import DTXD, twin_robot
 

@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 
-from drivers.xm430 import XM430Config, XM430Driver
 from dtxd.config import Config, ConfigError, DaemonConfig, ZenohConfig, load
 from dtxd.control.build import baseline_policy, build_task, driver_robot
 from dtxd.control.controllers import Babbling, Silent
@@ -19,11 +18,12 @@ from dtxd.control.safety import Safety, SafetyConfig
 from dtxd.control.task import LockstepClock, WallClock
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
+from dtxd.drivers.xm430 import XM430Config, XM430Driver
 from dtxd.dtxnet.config import BabbleConfig
 from dtxd.perception.image import ImageConfig
-from sim.dxl_bus import DxlBusTwin
-from sim.params import WorldParams
-from sim.rig import BusPhysics
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.params import WorldParams
+from dtxd.sim.rig import BusPhysics
 from tests.support.dxl_sdk import run_for
 from tests.support.loopback import free_port
 

@@ -10,12 +10,12 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from drivers.base import DeviceNotFound, DriverError, LifecycleError, Sample, State
-from drivers.clock import ClockMap
-from drivers.mic import DRIFT_WINDOW, MAX_DRIFT, AudioBlock, MicConfig, MicDriver
+from dtxd.drivers.base import DeviceNotFound, DriverError, LifecycleError, Sample, State
+from dtxd.drivers.clock import ClockMap
+from dtxd.drivers.mic import DRIFT_WINDOW, MAX_DRIFT, AudioBlock, MicConfig, MicDriver
 from dtxd.perception.sound import band_peak
-from sim.mic_twin import MicTwin
-from sim.world import World
+from dtxd.sim.mic_twin import MicTwin
+from dtxd.sim.world import World
 from tests.support.loopback import wait_for
 
 FS = 48_000
@@ -164,7 +164,7 @@ def test_a_stalled_callback_loses_audio_and_the_gap_is_counted(
             time.sleep(0.5)  # the stall under test, a duration
 
     mic.add_listener(stall)
-    caplog.set_level(logging.WARNING, logger="drivers.mic")
+    caplog.set_level(logging.WARNING, logger="dtxd.drivers.mic")
     mic.configure()
     mic.activate()
     assert wait_for(lambda: mic.gaps > 0)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.mic_twin import MicTwin
+from dtxd.sim.mic_twin import MicTwin
 from tests.support.twin_robot import DTXD
 
 

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from drivers.d435_config import D435Config
 from dtxd.config import Config, DaemonConfig, ZenohConfig
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
+from dtxd.drivers.d435_config import D435Config
 from tests.support.daemon import wait_ticks
 from tests.support.loopback import free_port, wait_for
 

@@ -15,7 +15,7 @@ from dtxd.dtxnet.step import ControlStep
 from dtxd.experiments.metrics import score
 from dtxd.perception.image import ImageConfig
 from dtxd.perception.task import RISE_MIN, RISE_RATIO, SoundCalibration, onsets
-from sim.world import World
+from dtxd.sim.world import World
 
 pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
 

@@ -31,8 +31,8 @@ TICKS = 60  # 4 s at 15 Hz
 
 def _recorded_states(path: Path) -> list[tuple]:
     """(joints, image, target) of each tick of a lockstep run of the checkpoint's own planner."""
-    from sim.vary import twin
-    from sim.world import World
+    from dtxd.sim.vary import twin
+    from dtxd.sim.world import World
 
     cfg = Config()
     world = World(twin(1, False), seed=1)

@@ -22,7 +22,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from drivers.d435_config import D435Config
 from dtxd.cli import main
 from dtxd.clients.client import request
 from dtxd.clients.play import Arm, Part, assign, parse_part, plan, strikes
@@ -30,6 +29,7 @@ from dtxd.clients.score import Note, ScoreError, VolumeCurve, read_score
 from dtxd.config import Config, DaemonConfig, ZenohConfig
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
+from dtxd.drivers.d435_config import D435Config
 from dtxd.experiments.metrics import match
 from dtxd.transport import session_config
 from tests.support import cores

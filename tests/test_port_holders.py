@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers.xm430_port import PortInUse, open_port
 from dtxd.config import ZenohConfig
 from dtxd.daemon.bridge import Bridge
+from dtxd.drivers.xm430_port import PortInUse, open_port
 from dtxd.transport import BridgeError
 from tests.support.loopback import free_port
 

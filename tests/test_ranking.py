@@ -21,7 +21,7 @@ from dtxd.dtxnet.control import ControlStep, DTXNetController
 from dtxd.dtxnet.data import split_windows
 from dtxd.experiments import counterfactual, ranking
 from dtxd.perception.task import onsets, task_loss
-from sim.world import World
+from dtxd.sim.world import World
 
 pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
 

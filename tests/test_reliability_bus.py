@@ -19,11 +19,11 @@ from pathlib import Path
 import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
-from drivers.base import DeviceNotFound, DriverError, HardwareFault, State
-from drivers.xm430 import XM430Config, XM430Driver
-from drivers.xm430_port import scan
-from sim.dxl_bus import DxlBusTwin
-from sim.rig import BusPhysics
+from dtxd.drivers.base import DeviceNotFound, DriverError, HardwareFault, State
+from dtxd.drivers.xm430 import XM430Config, XM430Driver
+from dtxd.drivers.xm430_port import scan
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.rig import BusPhysics
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -34,7 +34,7 @@ ADDR_TORQUE_ENABLE = 64
 HOLDER = textwrap.dedent(
     """
     import select, sys
-    from drivers.xm430 import XM430Config, XM430Driver
+    from dtxd.drivers.xm430 import XM430Config, XM430Driver
     d = XM430Driver(XM430Config(port=sys.argv[1], retries=2))
     d.configure()
     d.activate()
@@ -247,7 +247,7 @@ def test_dtxd_scan_of_a_missing_port_exits_69_with_one_error_line() -> None:
 )
 def test_the_twin_cli_refuses_bad_arguments_in_one_line(args: list[str], problem: str) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "sim.dxl_twin", *args],
+        [sys.executable, "-m", "dtxd.sim.dxl_twin", *args],
         capture_output=True,
         text=True,
         timeout=30,
@@ -256,6 +256,6 @@ def test_the_twin_cli_refuses_bad_arguments_in_one_line(args: list[str], problem
     )
     assert proc.returncode == 2, proc.stderr  # argparse's usage error
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("python -m sim.dxl_twin: error:"), proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("python -m dtxd.sim.dxl_twin: error:"), proc.stderr
     assert problem in lines[0]
     assert proc.stdout == ""  # no pty was opened and announced

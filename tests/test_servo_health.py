@@ -12,12 +12,12 @@ import time
 import numpy as np
 import pytest
 
-from drivers.base import DriverError, HardwareFault, State
-from drivers.xm430 import XM430Config, XM430Driver
-from drivers.xm430_health import Health, Limits
-from sim.dxl_bus import DxlBusTwin
-from sim.dxl_motor import HEAT_AT_STALL, HEAT_TAU, TORQUE_CONSTANT, MotorModel
-from sim.rig import BusPhysics
+from dtxd.drivers.base import DriverError, HardwareFault, State
+from dtxd.drivers.xm430 import XM430Config, XM430Driver
+from dtxd.drivers.xm430_health import Health, Limits
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.dxl_motor import HEAT_AT_STALL, HEAT_TAU, TORQUE_CONSTANT, MotorModel
+from dtxd.sim.rig import BusPhysics
 from tests.support.loopback import wait_for
 
 
@@ -81,7 +81,7 @@ def test_writes_poll_the_health_once_a_period_without_waiting_for_it(bus, driver
 
 
 def test_an_overheating_servo_warns_once_and_stops_itself_as_the_xm430_does(bus, driver, caplog) -> None:
-    caplog.set_level(logging.INFO, logger="drivers.xm430_health")
+    caplog.set_level(logging.INFO, logger="dtxd.drivers.xm430_health")
     bus.servo(2).set_environment(temperature=85)  # 85 C: past the 80 C Temperature Limit
     for _ in range(3):
         driver.poll_health()

@@ -15,17 +15,17 @@ import threading
 import pytest
 import zenoh
 
-from drivers.base import DriverError, State
-from drivers.xm430 import XM430Config, XM430Driver
 from dtxd.config import Config, DaemonConfig, ZenohConfig
 from dtxd.control.controllers import Silent
 from dtxd.control.devices import Supervisor
 from dtxd.daemon.service import Daemon
 from dtxd.daemon.threaded import running_in_thread
+from dtxd.drivers.base import DriverError, State
+from dtxd.drivers.xm430 import XM430Config, XM430Driver
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.dxl_reader import RawReader
+from dtxd.sim.rig import BusPhysics
 from dtxd.transport import session_config
-from sim.dxl_bus import DxlBusTwin
-from sim.dxl_reader import RawReader
-from sim.rig import BusPhysics
 from tests.support.loopback import free_port, wait_for
 
 IDS = (1, 2)

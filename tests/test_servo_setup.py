@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
-from drivers.xm430 import XM430Config, XM430Driver
-from drivers.xm430_setup import Found, SetupRefused, assign
 from dtxd.bringup import store_zero
 from dtxd.cli import main
 from dtxd.config import load
-from sim.dxl_bus import DxlBusTwin
+from dtxd.drivers.xm430 import XM430Config, XM430Driver
+from dtxd.drivers.xm430_setup import Found, SetupRefused, assign
+from dtxd.sim.dxl_bus import DxlBusTwin
 from tests.support.dxl_sdk import read, write
 from tests.support.loopback import wait_for
 

@@ -16,7 +16,7 @@ import pytest
 from dtxd.config import ConfigError, load
 from dtxd.control.safety import SafetyConfig
 from dtxd.dtxnet.config import PHYSICAL_MAX, PHYSICAL_MIN, SOFT_MARGIN
-from sim.params import WorldParams
+from dtxd.sim.params import WorldParams
 
 
 @pytest.mark.parametrize(

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dtxd.perception.sound import band_peak
-from sim.params import SoundParams
-from sim.sound import DrumSynth
+from dtxd.sim.params import SoundParams
+from dtxd.sim.sound import DrumSynth
 
 pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.xm430 import TORQUE_CEILING
 from dtxd.control.safety import EstopLatch, Safety, SafetyConfig, excursion
 from dtxd.control.timeline import (
     MAX_PENDING,
@@ -17,6 +16,7 @@ from dtxd.control.timeline import (
     make_pattern,
     next_horizon,
 )
+from dtxd.drivers.xm430 import TORQUE_CEILING
 
 PERIOD = 1 / 15
 

@@ -14,18 +14,18 @@ import itertools
 import numpy as np
 import pytest
 
-from drivers.xm430 import (
+from dtxd.config import ConfigError, load
+from dtxd.drivers.xm430 import (
     CURRENT_UNIT_RANGE,
     TORQUE_CEILING,
     TORQUE_CONSTANT_RANGE,
     XM430Config,
     XM430Driver,
 )
-from dtxd.config import ConfigError, load
-from sim.dxl_bus import DxlBusTwin
-from sim.dxl_motor import CURRENT_UNIT, TORQUE_CONSTANT
-from sim.dxl_protocol import ERR_DATA_LIMIT
-from sim.rig import BusPhysics
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.dxl_motor import CURRENT_UNIT, TORQUE_CONSTANT
+from dtxd.sim.dxl_protocol import ERR_DATA_LIMIT
+from dtxd.sim.rig import BusPhysics
 
 PER_UNIT = CURRENT_UNIT * TORQUE_CONSTANT  # N m of real torque per Goal Current unit
 

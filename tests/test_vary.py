@@ -12,9 +12,9 @@ from dtxd.cli import main
 from dtxd.config import Config
 from dtxd.dataset import open_run
 from dtxd.experiments.evaluate import run_one
-from sim.params import WorldParams
-from sim.vary import KNOBS, drawn, varied
-from sim.world import World
+from dtxd.sim.params import WorldParams
+from dtxd.sim.vary import KNOBS, drawn, varied
+from dtxd.sim.world import World
 
 pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
 

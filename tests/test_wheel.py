@@ -13,6 +13,7 @@ import site
 import subprocess
 import sys
 import venv
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -112,3 +113,24 @@ def test_without_pyrealsense2_the_default_drums_on_the_servo_and_mic_twins(wheel
     sees.write_text(f'[daemon]\nmodel = "{ROOT / "models" / "dtxnet-3+.pt"}"\n')
     refused = _run(bin_dir, tmp_path, "--config", str(sees), "run", "--sim", "--seconds", "5")
     assert refused.returncode == 69 and "pip install 'dtxd[camera]'" in refused.stderr.splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_the_wheel_installs_dtxd_alone_with_every_module_of_the_tree(wheel: Path, tmp_path: Path) -> None:
+    """Only `dtxd` lands in site-packages (drivers and the twins as dtxd.drivers, dtxd.sim), with every module."""
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
+    tops = {n.split("/")[0] for n in names}
+    assert tops == {"dtxd", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}, tops
+    tree = {str(p.relative_to(ROOT)) for p in (ROOT / "dtxd").rglob("*.py") if "__pycache__" not in p.parts}
+    assert tree - set(names) == set()  # a package missing from pyproject's list would be missed here
+    bin_dir = _venv(tmp_path / "venv", wheel)
+    packages = Path(
+        subprocess.check_output([bin_dir / "python", "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"])
+        .decode()
+        .strip()
+    )
+    installed = {p.name for p in packages.iterdir() if not p.name.endswith((".pth", ".dist-info"))}
+    assert installed == {"dtxd"}, installed  # beside the .pth of the dev venv's packages and the record
+    run = [bin_dir / "python", "-c", "import dtxd.drivers.xm430, dtxd.sim.rig; print(dtxd.sim.rig.__file__)"]
+    assert str(packages / "dtxd" / "sim" / "rig.py") in subprocess.check_output(run, cwd=tmp_path, text=True)

@@ -10,7 +10,7 @@ import pytest
 from dtxd.control.babble import RandomTorque
 from dtxd.dtxnet.config import BabbleConfig
 from dtxd.perception.sound import band_peak
-from sim.world import World
+from dtxd.sim.world import World
 
 pytestmark = pytest.mark.batch  # lockstep and computation only: no clock, no time bound
 

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
-from drivers.base import CommError, DeviceNotFound, HardwareFault, State
-from drivers.xm430 import WatchdogExpired, XM430Config, XM430Driver
-from drivers.xm430_port import scan
-from sim.dxl_bus import DxlBusTwin
-from sim.params import WorldParams
-from sim.rig import BusPhysics
-from sim.world import World
+from dtxd.drivers.base import CommError, DeviceNotFound, HardwareFault, State
+from dtxd.drivers.xm430 import WatchdogExpired, XM430Config, XM430Driver
+from dtxd.drivers.xm430_port import scan
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.params import WorldParams
+from dtxd.sim.rig import BusPhysics
+from dtxd.sim.world import World
 from tests.support.loopback import wait_for
 
 KT, UNIT = 3.0 / 2.3, 2.69e-3
@@ -242,7 +242,7 @@ def test_sdk_position_mode_script_reaches_its_goal() -> None:
 
 def test_the_twin_runs_on_its_own_and_prints_its_pty() -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sim.dxl_twin", "--ids", "3", "4"], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-m", "dtxd.sim.dxl_twin", "--ids", "3", "4"], stdout=subprocess.PIPE, text=True
     )
     try:
         path = proc.stdout.readline().strip()

@@ -21,10 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.base import DeviceNotFound, DriverError, Sample
-from drivers.d435 import D435Driver
-from drivers.d435_config import D435Config
 from dtxd.config import Config, state_dir
+from dtxd.drivers.base import DeviceNotFound, DriverError, Sample
+from dtxd.drivers.d435 import D435Driver
+from dtxd.drivers.d435_config import D435Config
 from dtxd.versions import versions
 
 COMMAND = "dtxd camera background"
@@ -118,13 +118,13 @@ def load(cfg: Config) -> np.ndarray:
 @contextlib.contextmanager
 def camera_device(config: D435Config) -> Iterator[object | None]:
     """The librealsense device a `twin:PATH` serial names, hosted here while inside; None for a real camera."""
-    from sim.rs_link import socket_of  # a plain module: no physics, no camera SDK
+    from dtxd.sim.rs_link import socket_of  # a plain module: no physics, no camera SDK
 
     path = socket_of(config.serial)
     if path is None:
         yield None
         return
-    from sim.rs_link import RemoteCamera
+    from dtxd.sim.rs_link import RemoteCamera
 
     try:
         remote = RemoteCamera(path)

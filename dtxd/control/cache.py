@@ -16,9 +16,9 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from drivers.base import Sample
-from drivers.clock import ClockMap
-from drivers.mic import AudioWindow
+from dtxd.drivers.base import Sample
+from dtxd.drivers.clock import ClockMap
+from dtxd.drivers.mic import AudioWindow
 
 
 @dataclass(frozen=True)

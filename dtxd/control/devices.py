@@ -16,15 +16,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers import d435
-from drivers.base import Driver, DriverError, State
-from drivers.d435 import D435Driver
-from drivers.mic import MicDriver
-from drivers.xm430 import XM430Driver
 from dtxd.config import Config
 from dtxd.control.background import camera_device
 from dtxd.control.background import load as load_background
 from dtxd.control.cache import StateCache
+from dtxd.drivers import d435
+from dtxd.drivers.base import Driver, DriverError, State
+from dtxd.drivers.d435 import D435Driver
+from dtxd.drivers.mic import MicDriver
+from dtxd.drivers.xm430 import XM430Driver
 
 log = logging.getLogger(__name__)
 FRAME_WAIT = 2.0  # s to wait for the first camera frame and audio before control starts
@@ -72,7 +72,7 @@ def open_devices(cfg: Config, sim: bool, seed: int, camera: bool = True) -> Iter
     with stack:
         xm430_cfg, mic_cfg, device, rig, background = cfg.xm430, cfg.mic, None, None, None
         if sim:
-            from sim.rig import TwinRig
+            from dtxd.sim.rig import TwinRig
 
             rig = stack.enter_context(TwinRig(seed=seed, ids=cfg.xm430.ids, camera=camera))
             xm430_cfg = dataclasses.replace(xm430_cfg, port=rig.bus.port)

@@ -19,8 +19,8 @@ from typing import Protocol
 
 import numpy as np
 
-from drivers.base import DriverError, State
-from drivers.xm430 import TorqueDisabled, WatchdogExpired
+from dtxd.drivers.base import DriverError, State
+from dtxd.drivers.xm430 import TorqueDisabled, WatchdogExpired
 from dtxd.perception.image import ImageConfig, ImagePipeline
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration

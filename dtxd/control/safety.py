@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.xm430 import TORQUE_CEILING
+from dtxd.drivers.xm430 import TORQUE_CEILING
 from dtxd.dtxnet.config import PHYSICAL_MAX, PHYSICAL_MIN, soft_limits_problem
 
 log = logging.getLogger(__name__)

@@ -44,9 +44,9 @@ from dataclasses import dataclass
 
 import zenoh
 
-from drivers import holders
 from dtxd.config import ZenohConfig
 from dtxd.daemon.logs import LOG_EVERY, Throttle
+from dtxd.drivers import holders
 from dtxd.transport import BridgeError, one_line, session_config
 from dtxd.wire import CommandError, dumps, parse_estop
 

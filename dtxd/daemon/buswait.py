@@ -22,9 +22,9 @@ import threading
 import time
 from collections.abc import Callable
 
-from drivers.base import DeviceNotFound, DriverError
-from drivers.xm430 import XM430Config
-from drivers.xm430_bus import XM430Bus
+from dtxd.drivers.base import DeviceNotFound, DriverError
+from dtxd.drivers.xm430 import XM430Config
+from dtxd.drivers.xm430_bus import XM430Bus
 
 log = logging.getLogger("dtxd")
 RETRY = 2.0  # s between probes

@@ -13,7 +13,7 @@ import numpy as np
 
 from dtxd.config import check_writable
 from dtxd.perception.sound import band_peak
-from sim.world import World
+from dtxd.sim.world import World
 
 READY = np.array([-0.6, 0.0])  # rad, swung back from the drum
 STRIKE_TORQUES = (0.1, 0.2, 0.3)  # N m on the shoulder, one strike each

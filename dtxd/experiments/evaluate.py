@@ -111,8 +111,8 @@ def run_lockstep(
     world is the seed's varied twin (`sim.vary`), else the nominal one. `volume` (LOW:HIGH) maps
     a score's velocities to o, as `dtxd play --volume` does.
     """
-    from sim.vary import twin
-    from sim.world import World
+    from dtxd.sim.vary import twin
+    from dtxd.sim.world import World
 
     world = World(twin(seed, vary), seed=seed)
     checkpoint = Checkpoint(_model(models, name, cfg)) if _is_dtxnet(name) else None
@@ -232,7 +232,7 @@ def run_one(
     on the seed's varied twin (lockstep only), whose drawn parameters its record keeps. `volume`
     maps a score's velocities to o (LOW:HIGH; play's default without it).
     """
-    from sim.vary import drawn, twin
+    from dtxd.sim.vary import drawn, twin
 
     frames: list | None = [] if film else None
     cfg = _setup(cfg, name)

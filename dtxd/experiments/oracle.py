@@ -26,7 +26,7 @@ from dtxd.dtxnet.config import ControlConfig
 from dtxd.dtxnet.step import ControlStep
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration, task_loss
-from sim.world import World
+from dtxd.sim.world import World
 
 
 @dataclass(frozen=True)

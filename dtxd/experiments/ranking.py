@@ -49,8 +49,8 @@ from dtxd.dtxnet.step import ControlStep
 from dtxd.experiments.oracle import Oracle, OracleConfig
 from dtxd.perception.sound import band_peak
 from dtxd.perception.task import SoundCalibration, onsets, task_loss
+from dtxd.sim.world import World
 from dtxd.versions import versions
-from sim.world import World
 
 LEADS = range(1, 7)  # ticks from a branched state to its target
 GRID = 5  # constant torques per motor, evenly over [u_min, u_max]

@@ -200,8 +200,8 @@ def _rig(cfg: Config, sim: bool, lockstep: bool, vary: bool = False) -> Iterator
     """The drivers in real time (hardware or twins, supervised) or the world in lockstep (varied with `vary`)."""
     trained = trained_settings(cfg, None)
     if lockstep:
-        from sim.vary import drawn, twin
-        from sim.world import World
+        from dtxd.sim.vary import drawn, twin
+        from dtxd.sim.world import World
 
         world = World(twin(cfg.collect.seed, vary), seed=cfg.collect.seed)
         try:

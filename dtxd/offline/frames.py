@@ -48,7 +48,7 @@ def _serve(conn: Connection, params, background: np.ndarray, image: ImageConfig)
     # The workers are the parallelism: llvmpipe rasterises in the worker's own thread (0 threads),
     # the same pixels as with threads of its own, without handing each frame over to one.
     os.environ.setdefault("LP_NUM_THREADS", "0")
-    from sim.world import World
+    from dtxd.sim.world import World
 
     requests: queue.SimpleQueue = queue.SimpleQueue()
     threading.Thread(target=_take_requests, args=(conn, requests), daemon=True).start()

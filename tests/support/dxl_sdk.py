@@ -9,10 +9,10 @@ from typing import NamedTuple
 
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
-from sim.dxl_bus import DxlBusTwin
-from sim.params import WorldParams
-from sim.rig import BusPhysics
-from sim.world import World
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.params import WorldParams
+from dtxd.sim.rig import BusPhysics
+from dtxd.sim.world import World
 
 CHUNK_S = BusPhysics.CHUNK / 600.0  # one servo-loop update of the world: 4 physics steps
 
@@ -29,7 +29,7 @@ class Rig(NamedTuple):
 
 @contextlib.contextmanager
 def twin_rig() -> Iterator[Rig]:
-    """The twin with full servo torque (as `python -m sim.dxl_twin` has it) and an SDK client at 1 Mbit/s."""
+    """The twin with full servo torque (as `python -m dtxd.sim.dxl_twin` has it) and an SDK client at 1 Mbit/s."""
     world = World(WorldParams(torque_limit=3.0))
     try:
         with DxlBusTwin((1, 2)) as bus:

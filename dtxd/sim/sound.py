@@ -6,7 +6,7 @@ import functools
 
 import numpy as np
 
-from sim.params import SoundParams
+from dtxd.sim.params import SoundParams
 
 # A partial's amplitude below this is inaudible (-140 dB full scale): skip synthesising a silent head.
 _SILENT = 1e-7

@@ -19,9 +19,9 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "osmesa")  # CPU offscreen rendering; must precede the import
 import mujoco
 
-from sim.mjcf import build_mjcf
-from sim.params import WorldParams
-from sim.sound import DrumSynth
+from dtxd.sim.mjcf import build_mjcf
+from dtxd.sim.params import WorldParams
+from dtxd.sim.sound import DrumSynth
 
 MOTORS = ("shoulder", "elbow")
 STICK_GEOMS = ("stick", "mallet")

@@ -25,7 +25,7 @@ import math
 import time
 from dataclasses import dataclass
 
-from drivers.xm430_table import (
+from dtxd.drivers.xm430_table import (
     MAX_VOLTAGE_LIMIT,
     MIN_VOLTAGE_LIMIT,
     TEMPERATURE_LIMIT,

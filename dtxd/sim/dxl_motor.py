@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import math
 
-from sim.dxl_profile import VEL_UNIT, Profile, VelocityRamp
-from sim.dxl_shared import PRIVATE, SENSOR
-from sim.dxl_table import BY_NAME, POSITION_MODES, TABLE_SIZE
+from dtxd.sim.dxl_profile import VEL_UNIT, Profile, VelocityRamp
+from dtxd.sim.dxl_shared import PRIVATE, SENSOR
+from dtxd.sim.dxl_table import BY_NAME, POSITION_MODES, TABLE_SIZE
 
 TORQUE_CONSTANT = 3.0 / 2.3  # N m/A, the XM430-W210's stall ratio at 12 V
 CURRENT_UNIT = 2.69e-3  # A per Goal/Present Current unit

@@ -4,7 +4,7 @@ This is what a user's stray script, `cat /dev/ttyUSB0` or a serial monitor does 
 driver then loses replies, or finds the port ready to read and nothing there, which pyserial
 reports as an unplugged adapter ("device reports readiness to read but returned no data").
 `RawReader(port)` runs it in a process of its own, as such a program would be;
-`python -m sim.dxl_reader PORT` is that process.
+`python -m dtxd.sim.dxl_reader PORT` is that process.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ class RawReader:
     def start(self) -> None:
         """Returns once the reader has the port open."""
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "sim.dxl_reader", self.port],
+            [sys.executable, "-m", "dtxd.sim.dxl_reader", self.port],
             stdout=subprocess.PIPE,
             stdin=subprocess.DEVNULL,
             text=True,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.params import CameraParams, LinkParams, WorldParams
+from dtxd.sim.params import CameraParams, LinkParams, WorldParams
 
 ARM_RGBA = "0.92 0.92 0.90 1"
 SERVO_RGBA = "0.80 0.80 0.82 1"

@@ -5,7 +5,7 @@ as to the hardware: the servo bus on `rig.bus.port`, the camera as `rig.camera.d
 microphone as the ALSA device `rig.mic.device_name`. `run_realtime` advances the world at
 wall-clock pace in a thread of its own: physics and servo loop at 150 Hz, a camera frame at
 the camera's rate, and the audio as it is produced. `BusPhysics` couples the servo bus to the
-world, and `run_paced` is the one real-time loop (`python -m sim.dxl_twin` runs it too).
+world, and `run_paced` is the one real-time loop (`python -m dtxd.sim.dxl_twin` runs it too).
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from typing import Protocol
 
 import numpy as np
 
-from sim.dxl_bus import DxlBusTwin
-from sim.mic_twin import MicTwin
-from sim.params import WorldParams
-from sim.world import MOTORS, World
+from dtxd.sim.dxl_bus import DxlBusTwin
+from dtxd.sim.mic_twin import MicTwin
+from dtxd.sim.params import WorldParams
+from dtxd.sim.world import MOTORS, World
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ class FrameSink(Protocol):
 
 def _camera_twin(world: World, fps: int):
     """The D435 twin, imported here: a rig without a camera runs where pyrealsense2 is not installed."""
-    from sim.rs_twin import RealSenseTwin
+    from dtxd.sim.rs_twin import RealSenseTwin
 
     return RealSenseTwin(world.params.camera, fps=fps)
 

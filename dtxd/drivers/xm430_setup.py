@@ -26,10 +26,10 @@ from dataclasses import dataclass
 
 from dynamixel_sdk import COMM_SUCCESS
 
-from drivers.base import CommError, DeviceNotFound, DriverError, HardwareFault
-from drivers.xm430_bus import XM430Bus
-from drivers.xm430_port import SCAN_BAUDRATES, PortInUse, scan
-from drivers.xm430_table import (
+from dtxd.drivers.base import CommError, DeviceNotFound, DriverError, HardwareFault
+from dtxd.drivers.xm430_bus import XM430Bus
+from dtxd.drivers.xm430_port import SCAN_BAUDRATES, PortInUse, scan
+from dtxd.drivers.xm430_table import (
     ADDR_BAUD_RATE,
     ADDR_DRIVE_MODE,
     ADDR_HARDWARE_ERROR,

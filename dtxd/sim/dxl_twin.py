@@ -1,6 +1,6 @@
 """A Dynamixel XM430-W210 bus on a pseudo-terminal: Protocol 2.0 servos driving the twin world.
 
-For your own Dynamixel scripts: `python -m sim.dxl_twin [--ids 1 2] [--baud B] [--seed N]
+For your own Dynamixel scripts: `python -m dtxd.sim.dxl_twin [--ids 1 2] [--baud B] [--seed N]
 [--hardware-error ID=BITS]`
 prints the port's path (a link to its pty) on its first line and serves, with the world in
 real time, until interrupted. The servos answer at B bit/s only (default 1,000,000, as the
@@ -15,11 +15,11 @@ import argparse
 import contextlib
 import threading
 
-from sim.dxl_bus import DEFAULT_BAUDRATE, DxlBusTwin, check_ids
-from sim.dxl_table import BAUD_RATES
-from sim.params import ServoParams, WorldParams
-from sim.rig import BusPhysics, run_paced
-from sim.world import MOTORS, World
+from dtxd.sim.dxl_bus import DEFAULT_BAUDRATE, DxlBusTwin, check_ids
+from dtxd.sim.dxl_table import BAUD_RATES
+from dtxd.sim.params import ServoParams, WorldParams
+from dtxd.sim.rig import BusPhysics, run_paced
+from dtxd.sim.world import MOTORS, World
 
 
 class _Parser(argparse.ArgumentParser):
@@ -31,7 +31,7 @@ class _Parser(argparse.ArgumentParser):
 
 def main(argv: list[str] | None = None) -> int:
     """Serve the bus on a pty with the world in real time, until interrupted."""
-    ap = _Parser(prog="python -m sim.dxl_twin", description=__doc__.split("\n")[0])
+    ap = _Parser(prog="python -m dtxd.sim.dxl_twin", description=__doc__.split("\n")[0])
     ap.add_argument(
         "--ids", type=int, nargs="+", default=[1, 2], help=f"servo IDs, {len(MOTORS)} or more (default 1 2)"
     )

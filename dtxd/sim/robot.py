@@ -1,6 +1,6 @@
 """The whole twin as a stand-alone robot: a process that serves only device addresses.
 
-`dtxd twin DIR` (or `python -m sim.robot DIR`) runs the world in real time and serves:
+`dtxd twin DIR` (or `python -m dtxd.sim.robot DIR`) runs the world in real time and serves:
 
 - the servo bus on a pty, linked at `DIR/ttyDXL` (as udev links `/dev/serial/by-id/...`);
 - the microphone as an ALSA capture device, `dtxd_twin_mic`, visible to a process whose
@@ -44,12 +44,12 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.dxl_bus import DxlBusTwin, check_ids
-from sim.dxl_table import BAUD_RATES
-from sim.params import WorldParams
-from sim.rig import BusPhysics, TwinRig
-from sim.rs_link import FrameServer
-from sim.world import MOTORS, World
+from dtxd.sim.dxl_bus import DxlBusTwin, check_ids
+from dtxd.sim.dxl_table import BAUD_RATES
+from dtxd.sim.params import WorldParams
+from dtxd.sim.rig import BusPhysics, TwinRig
+from dtxd.sim.rs_link import FrameServer
+from dtxd.sim.world import MOTORS, World
 
 ARM_WORDS = {"out": False, "in": True}  # --arm: in the camera's view or not
 FACTORY_IDS, FACTORY_BAUDRATE = (1, 1), 57_600  # XM430s as they ship: every one ID 1, 57600 bit/s

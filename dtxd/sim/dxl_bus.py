@@ -36,11 +36,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.dxl_motor import CENTRE, MotorModel
-from sim.dxl_server import BusServer, open_pty, point_link, raise_priority, set_line_speed
-from sim.dxl_servo import AIR, SUPPLY, ServoTwin
-from sim.dxl_shared import PRIORITIES, SENSOR, Faults, SharedBus
-from sim.dxl_table import BAUD_RATES
+from dtxd.sim.dxl_motor import CENTRE, MotorModel
+from dtxd.sim.dxl_server import BusServer, open_pty, point_link, raise_priority, set_line_speed
+from dtxd.sim.dxl_servo import AIR, SUPPLY, ServoTwin
+from dtxd.sim.dxl_shared import PRIORITIES, SENSOR, Faults, SharedBus
+from dtxd.sim.dxl_table import BAUD_RATES
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVE_MODES = ("process", "thread")
@@ -118,7 +118,7 @@ class DxlBusTwin:
             args = [self._shared.fd, self._master, self._slave, len(self.servos), os.getpid(), self._priority]
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "sim.dxl_server", *map(str, args), self.port],
+                [sys.executable, "-m", "dtxd.sim.dxl_server", *map(str, args), self.port],
                 pass_fds=(self._shared.fd, self._master, self._slave),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,

@@ -23,7 +23,7 @@ from typing import TypeVar
 
 import numpy as np
 
-from drivers.base import (
+from dtxd.drivers.base import (
     CommError,
     DeviceNotFound,
     Driver,
@@ -33,9 +33,9 @@ from drivers.base import (
     PortError,
     State,
 )
-from drivers.xm430_bus import XM430Bus
-from drivers.xm430_health import POLL_PERIOD, Health, Limits
-from drivers.xm430_table import (
+from dtxd.drivers.xm430_bus import XM430Bus
+from dtxd.drivers.xm430_health import POLL_PERIOD, Health, Limits
+from dtxd.drivers.xm430_table import (
     ADDR_BUS_WATCHDOG,
     ADDR_CURRENT_LIMIT,
     ADDR_GOAL_CURRENT,

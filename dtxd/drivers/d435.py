@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import DeviceNotFound, Driver, DriverError
-from drivers.d435_config import D435Config
+from dtxd.drivers.base import DeviceNotFound, Driver, DriverError
+from dtxd.drivers.d435_config import D435Config
 
 try:
     import pyrealsense2 as rs

@@ -13,9 +13,9 @@ import contextlib
 import time
 from collections.abc import Iterator
 
-from sim import dxl_protocol as p
-from sim.dxl_shared import PRIVATE, SENSOR, BusLock, SeqBlock
-from sim.dxl_table import (
+from dtxd.sim import dxl_protocol as p
+from dtxd.sim.dxl_shared import PRIVATE, SENSOR, BusLock, SeqBlock
+from dtxd.sim.dxl_table import (
     BY_ADDR,
     BY_NAME,
     DATA_TO_SLOT,

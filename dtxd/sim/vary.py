@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.params import WorldParams
+from dtxd.sim.params import WorldParams
 
 # The draws have a generator of their own: the seed's drum noise stays what it is on the nominal twin.
 VARY_STREAM = 2

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from drivers import d435
+from dtxd.drivers import d435
 
 
 @dataclass(frozen=True)

@@ -16,9 +16,9 @@ from typing import NoReturn, TypeVar
 
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncWrite, PacketHandler
 
-from drivers.base import CommError, DriverError, HardwareFault, PortError
-from drivers.xm430_port import ExclusivePortHandler, open_port
-from drivers.xm430_table import (
+from dtxd.drivers.base import CommError, DriverError, HardwareFault, PortError
+from dtxd.drivers.xm430_port import ExclusivePortHandler, open_port
+from dtxd.drivers.xm430_table import (
     ADDR_GOAL_CURRENT,
     ADDR_HARDWARE_ERROR,
     ADDR_HEALTH,

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import serial
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
-from drivers import holders
-from drivers.base import DeviceNotFound
+from dtxd.drivers import holders
+from dtxd.drivers.base import DeviceNotFound
 
 log = logging.getLogger(__name__)
 

@@ -44,9 +44,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.base import DeviceNotFound, Driver, DriverError, State
-from drivers.clock import ClockMap
-from drivers.ring import SampleRing
+from dtxd.drivers.base import DeviceNotFound, Driver, DriverError, State
+from dtxd.drivers.clock import ClockMap
+from dtxd.drivers.ring import SampleRing
 
 if TYPE_CHECKING:
     import sounddevice as sd

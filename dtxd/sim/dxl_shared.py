@@ -24,7 +24,7 @@ import threading
 import weakref
 from collections.abc import Iterator, MutableSet
 
-from sim.dxl_table import TABLE_SIZE
+from dtxd.sim.dxl_table import TABLE_SIZE
 
 HEADER_SIZE = 128
 _STOP, _READY, _PACKETS = 0, 4, 8  # u32, u32, u64

@@ -20,7 +20,7 @@ import math
 import numpy as np
 import pyrealsense2 as rs
 
-from sim.params import CameraParams
+from dtxd.sim.params import CameraParams
 
 TWIN_NAME = "Intel RealSense D435 (dtxd twin)"
 TWIN_SERIAL = "twin-d435"

@@ -4,7 +4,7 @@
 runs them on the servos' control tables (`sim.dxl_servo`) in the bus's shared memory
 (`sim.dxl_shared`). A servo hears a packet only when the line speed the client set on the pty
 (termios) is its Baud Rate (8), as on a real bus. `DxlBusTwin` runs it in a process of its own
-(`python -m sim.dxl_server`, so the daemon's Python load cannot delay a reply) or in a thread.
+(`python -m dtxd.sim.dxl_server`, so the daemon's Python load cannot delay a reply) or in a thread.
 The server owns the pty: unplugging the adapter (`SharedBus.link`) closes it, so that whoever has
 it open gets I/O errors and its path goes away, and plugging it back opens a new one behind the
 same path. The servos stay powered meanwhile: their Bus Watchdog goes on timing.
@@ -26,10 +26,10 @@ import time
 import tty
 from collections.abc import Callable
 
-from sim import dxl_protocol as p
-from sim.dxl_servo import ServoTwin
-from sim.dxl_shared import PRIORITIES, Faults, SharedBus
-from sim.dxl_table import BAUD_RATES
+from dtxd.sim import dxl_protocol as p
+from dtxd.sim.dxl_servo import ServoTwin
+from dtxd.sim.dxl_shared import PRIORITIES, Faults, SharedBus
+from dtxd.sim.dxl_table import BAUD_RATES
 
 log = logging.getLogger(__name__)
 TCGETS2, TCSETS2 = 0x802C542A, 0x402C542B  # Linux: struct termios2, whose c_i/c_ospeed are bit/s
@@ -420,7 +420,7 @@ _READ_REPLIES = (p.READ, *_READS)  # what Status Return Level 1 still answers
 
 
 def main(argv: list[str]) -> int:
-    """Entry point of the server's own process: `python -m sim.dxl_server FD MASTER SLAVE N PARENT PRIORITY [LINK]`."""
+    """The server process's entry point: `python -m dtxd.sim.dxl_server FD MASTER SLAVE N PARENT PRIORITY [LINK]`."""
     # Ctrl-C reaches the whole process group: the parent stops this server once it has turned
     # the torque off, so the server must not die first and leave that write unanswered.
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.params import CameraParams
+from dtxd.sim.params import CameraParams
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +139,7 @@ class RemoteCamera:
     """A software D435 in this process, fed with the frames a `FrameServer` serves at `path`."""
 
     def __init__(self, path: Path, timeout: float = 5.0) -> None:
-        from sim.rs_twin import RealSenseTwin  # pyrealsense2: only where a twin camera is opened
+        from dtxd.sim.rs_twin import RealSenseTwin  # pyrealsense2: only where a twin camera is opened
 
         self.path = Path(path)
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)

@@ -41,7 +41,7 @@ from collections import deque
 
 import numpy as np
 
-from sim.alsa_fifo import FifoCaptureDevice
+from dtxd.sim.alsa_fifo import FifoCaptureDevice
 
 log = logging.getLogger(__name__)
 
