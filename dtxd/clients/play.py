@@ -348,12 +348,12 @@ class Unlikely:
         where = " (the loop's join)" if self.join else ""
         after = f"{1e3 * self.gap:.0f} ms after the previous strike{where}" if math.isfinite(self.gap) else "alone"
         lands = (
-            f"the model lands it from {1e3 * self.shortest:.0f} ms apart"
+            f"the model lands under half of those closer than {1e3 * self.shortest:.0f} ms"
             if math.isfinite(self.shortest)
-            else "the model does not land it even alone"
+            else "the model lands under half of them even alone"
         )
         at = f"  bar {self.strike.bar + bar_offset}, {self.strike.time:.3f} s, {self.robot}"
-        return f"{at}: o {self.strike.volume:.2f} {after}; {lands}"
+        return f"{at}: o {self.strike.volume:.2f}, {after}; {lands}"
 
 
 def unlikely(p: Plan, reach: Reach, seconds: float, loop: bool) -> list[Unlikely]:

@@ -19,12 +19,16 @@ A note *hits* when a hit onset is within +-1 tick of it (matched as `dtxd eval` 
 *lands* when it hits with o within VOLUME_TOLERANCE = 0.3 of what the model can give,
 min(asked, loudest). From those, per model (`table`): `loudest`, the highest median o struck at
 a level whose isolated notes hit (LANDS = 80 % of them or more); `softest`, the lowest level
-whose isolated notes land; per train level, `shortest_gap`, the smallest gap from which on every
-longer gap tested lands; and `map`, what `dtxd play` maps velocities 1 and 127 onto by default
-for this model: o 0.4 (as before tables) and `loudest`. The oracle's entry is the arm's own
-limit. The file keeps each model by its sha256 (what the daemon's status names), with the seeds,
-the planner, the versions and the command. Its trains are of one volume: a soft note right
-after a loud one is not measured.
+whose isolated notes land; per train level, `shortest_gap`, the smallest gap from which on
+every longer gap tested at least LIKELY = half of the notes hit: a note closer than that is
+unlikely to land, and `dtxd play` warns of it (its "landed" is a hit); `reliable_gap` the same
+for LANDS of them, and `*_at_volume` both for notes that land; a gap where only the isolated
+notes do is their shortest, ~1.5 s. And `map`, what `dtxd play` maps velocities 1 and 127 onto
+by default for this model: o 0.4 (as before tables) and `loudest`.
+The oracle's entry is the arm's own limit. The file keeps each model by its sha256 (what the
+daemon's status names), with the seeds, the planner, the versions, the command and every note
+(`--retable` computes the tables again from them). Its trains are of one volume: a soft note
+right after a loud one is not measured.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ import dataclasses
 import datetime
 import json
 import math
+import re
 import sys
 import tempfile
 import time
@@ -61,12 +66,14 @@ TRAIN = 5  # notes a train
 REST = 1.5  # s after a train
 RATE = 15.0  # Hz, the shipped models' control rate: the gaps are whole ticks of it
 VOLUME = "0.4:2.0"  # the probe's velocity map: 1 -> 0.4, 127 -> 2.0
-LANDS = 0.8  # the share of notes that must land
+LANDS = 0.8  # the share of notes that must land for a level to count (loudest, softest, reliable_gap)
+LIKELY = 0.5  # a note closer than the gap at which this share of its volume's notes hit is unlikely to land
 VOLUME_TOLERANCE = 0.3  # o: a hit lands within this of min(asked, the loudest): issue 34's volume error bar
 LEVEL_TOLERANCE = 0.02  # o: a note asked this near a level is that level's
 ISOLATED_TICKS = 20  # a note this many ticks or more after the previous one is isolated
+FIRST = 10**6  # ticks: the gap of a run's first note (after the run's silent lead)
 TPB, TEMPO = 480, 500_000  # 120 bpm: 960 MIDI ticks a second, 64 a control tick
-DEFAULT_SEEDS = (0, 1, 2)
+DEFAULT_SEEDS = tuple(range(10))  # a DTXNET's run takes seconds: enough notes a cell
 ORACLE_SEEDS = (0, 1)
 QUICK_LEVELS, QUICK_GAPS = (0.4, 1.2, 2.0), (2, 6)
 
@@ -137,12 +144,15 @@ def notes_of(series: dict) -> list[dict]:
     pairs = dict(match(wanted, onsets(measured)))
     out, previous = [], None
     for t in wanted:
-        gap = math.inf if previous is None else int(t - previous)
+        gap = FIRST if previous is None else int(t - previous)
         h = pairs.get(int(t))
         struck = hit_volume(measured, h) if h is not None else None
         out.append({"tick": int(t), "asked": float(target[t]), "gap": gap, "hit": h is not None, "struck": struck})
         previous = t
     return out
+
+
+NOTE_KEYS = ("tick", "asked", "gap", "hit", "struck")  # a stored note's fields, in order
 
 
 def _at(notes: list[dict], level: float) -> list[dict]:
@@ -154,10 +164,42 @@ def _cell(notes: list[dict], key: str) -> dict:
     """n, the share that hit and the share that landed, and the o struck by the hits (median, min, max)."""
     struck = [n["struck"] for n in notes if n["hit"]]
     share = {k: sum(n[k] for n in notes) / len(notes) if notes else math.nan for k in ("hit", key)}
-    cell = {"n": len(notes), "hit": share["hit"], "landed": share[key]}
+    cell = {
+        "n": len(notes),
+        "hit": share["hit"],
+        "landed": share[key],
+        "gap_min": min((n["gap"] for n in notes), default=None),
+    }
     if struck:
         cell |= {"struck_median": float(np.median(struck)), "struck_min": min(struck), "struck_max": max(struck)}
     return cell
+
+
+def _shortest(alone: dict, cells: dict[int, dict], key: str, share: float) -> float | None:
+    """The smallest gap (ticks) from which on every longer gap tested has `share` of its notes `key`; the
+    shortest gap of the isolated notes where only they do; None where not even they do."""
+    if not (alone["n"] and alone[key] >= share):
+        return None
+    shortest = alone["gap_min"]
+    for g in sorted(cells, reverse=True):  # down from the longest, while every gap does
+        if not (cells[g]["n"] and cells[g][key] >= share):
+            break
+        shortest = g
+    return shortest
+
+
+def _gap_entry(o: float, alone: dict, cells: dict[int, dict]) -> dict:
+    """A train level's row: the shortest gaps by each rule, and the shares per gap."""
+    row: dict = {"asked": o}
+    for name, key, share in (
+        ("shortest_gap", "hit", LIKELY),  # closer than this, under half of them hit: play warns
+        ("reliable_gap", "hit", LANDS),
+        ("shortest_gap_at_volume", "landed", LIKELY),
+        ("reliable_gap_at_volume", "landed", LANDS),
+    ):
+        ticks = _shortest(alone, cells, key, share)
+        row[f"{name}_ticks"], row[f"{name}_s"] = ticks, ticks / RATE if ticks is not None else None
+    return {**row, "isolated": alone, "by_gap": [{"ticks": g, "s": g / RATE, **c} for g, c in cells.items()]}
 
 
 def table(notes: list[dict], probe: Probe) -> dict:
@@ -183,22 +225,7 @@ def table(notes: list[dict], probe: Probe) -> dict:
         mine = _at(notes, o)
         cells = {g: _cell([n for n in mine if n["gap"] == g], "landed") for g in probe.gaps}
         alone = _cell([n for n in mine if n["gap"] >= ISOLATED_TICKS], "landed")
-        shortest = None
-        if alone["n"] and alone["landed"] >= LANDS:
-            shortest = ISOLATED_TICKS
-            for g in sorted(probe.gaps, reverse=True):  # down from the longest, while every gap lands
-                if not (cells[g]["n"] and cells[g]["landed"] >= LANDS):
-                    break
-                shortest = g
-        gaps.append(
-            {
-                "asked": o,
-                "shortest_gap_ticks": shortest,  # None: not even its isolated notes land
-                "shortest_gap_s": shortest / RATE if shortest is not None else None,
-                "isolated": alone,
-                "by_gap": [{"ticks": g, "s": g / RATE, **cells[g]} for g in probe.gaps],
-            }
-        )
+        gaps.append(_gap_entry(o, alone, cells))
     low = VELOCITY_FLOOR  # velocity 1 asks what it asked before tables; `softest` says whether it lands
     high = max(low, loudest) if loudest is not None else None
     return {
@@ -261,6 +288,7 @@ def measure(
                 "wall_s": sum(walls),
                 **_identity(cfg, name, samples),
                 **table(notes, probe),
+                "notes": [_stored([n[k] for k in NOTE_KEYS]) for n in notes],  # every seed's, for `--retable`
             }
             log(f"playability: {name}: {summary(entry)}")
             out[name] = entry
@@ -293,8 +321,12 @@ def summary(entry: dict) -> str:
     def f(x):
         return "-" if x is None else f"{x:.2f}"
 
+    def ms(x):
+        return f"{1e3 * x:.0f} ms" if x is not None else "never"
+
     gaps = ", ".join(
-        f"o {g['asked']:g}: " + (f"{1e3 * g['shortest_gap_s']:.0f} ms" if g["shortest_gap_s"] else "never")
+        f"o {g['asked']:g}: {ms(g['shortest_gap_s'])} (80 %: {ms(g['reliable_gap_s'])}; "
+        f"at its volume {ms(g['shortest_gap_at_volume_s'])})"
         for g in entry["gaps"]
     )
     m = entry["map"] or {}
@@ -321,12 +353,24 @@ def write(doc: dict, out: Path, command: str) -> dict:
             "dtxd/experiments/playability.py measures them (issue 34); the oracle is the arm's own limit"
         ),
         "lands": LANDS,
+        "likely": LIKELY,
         "models": sorted(models.values(), key=lambda m: m["model"]),
         "oracle": old.get("oracle"),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(new, indent=2, default=_json) + "\n")
+    out.write_text(_dumps(new))
     return new
+
+
+def _stored(row: list) -> list:
+    """A note's row as stored: o to 4 decimals (it is good to about 1e-3)."""
+    return [round(x, 4) if isinstance(x, float) else x for x in row]
+
+
+def _dumps(doc: dict) -> str:
+    """Indented JSON with each list of plain values on one line (the notes: a row each)."""
+    text = json.dumps(doc, indent=2, default=_json)
+    return re.sub(r"\[\s+([^\[\]{}]*?)\s+\]", lambda m: "[" + " ".join(m[1].split()) + "]", text) + "\n"
 
 
 def _json(x):
@@ -348,18 +392,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--oracle-samples", type=int, help="the oracle's rollouts a tick")
     p.add_argument("--out", type=Path, default=assets.path(PLAYABILITY), help="the table (default: beside the model)")
     p.add_argument("--quick", action="store_true", help="3 levels, 2 gaps, seed 0: printed, nothing written")
+    p.add_argument("--retable", action="store_true", help="no runs: the tables of --out again from its stored notes")
     args = p.parse_args(argv)
+    log = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
+    if args.retable:
+        retable(args.out)
+        log(f"wrote {args.out}")
+        return 0
     probe = Probe(QUICK_LEVELS, 1, QUICK_LEVELS[:2], QUICK_GAPS) if args.quick else Probe()
     seeds, oracle_seeds = ([0], [0]) if args.quick else (args.seeds, args.oracle_seeds)
-    log = lambda text: print(text, file=sys.stderr, flush=True)  # noqa: E731
-    doc = measure(args.controllers.split(","), seeds, oracle_seeds, args.model, probe, args.oracle_samples, log=log)
-    if args.quick:
-        print(json.dumps(doc, indent=2, default=_json))
-        return 0
     command = " ".join(["./dev python -m dtxd.experiments.playability", *(sys.argv[1:] if argv is None else argv)])
-    write(doc, args.out, command)
-    log(f"wrote {args.out}")
+    for name in args.controllers.split(","):  # each written as it is done: the oracle takes long
+        doc = measure([name], seeds, oracle_seeds, args.model, probe, args.oracle_samples, log=log)
+        if args.quick:
+            print(json.dumps(doc, indent=2, default=_json))
+            continue
+        write(doc, args.out, command)
+        log(f"wrote {name} into {args.out}")
     return 0
+
+
+def retable(path: Path) -> dict:
+    """The tables of the file at `path` computed again from the notes each entry keeps (after a change of `table`)."""
+    doc = json.loads(path.read_text())
+    doc["lands"], doc["likely"] = LANDS, LIKELY
+    for entry in [*doc["models"], doc["oracle"]]:
+        if entry is None:
+            continue
+        d = entry["probe"]
+        probe = Probe(tuple(d["levels"]), d["repeats"], tuple(d["train_levels"]), tuple(d["gaps"]))
+        entry["notes"] = [_stored(n) for n in entry["notes"]]
+        entry.update(table([dict(zip(NOTE_KEYS, n, strict=True)) for n in entry["notes"]], probe))
+    doc["retabled"] = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    path.write_text(_dumps(doc))
+    return doc
 
 
 if __name__ == "__main__":
