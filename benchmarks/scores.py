@@ -202,7 +202,7 @@ def _row(path: Path, rows: list[dict], results: list[dict], wall: float) -> dict
 def _run(path: Path, r: dict) -> dict:
     """One run's figures for the JSON."""
     keep = ("controller", "seed", "ticks", "n_hits", "n_targets", "wall_s", *FIGURES)
-    return {"score": path.stem, **{k: r[k] for k in keep}, "start": r["score_targets"]}
+    return {"name": path.stem, **{k: r[k] for k in keep}, "start": r["score_targets"]}  # "score": the metric
 
 
 def _line(row: dict) -> str:

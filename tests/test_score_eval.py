@@ -233,3 +233,5 @@ def test_the_score_bench_runs_the_default_under_a_config_file_and_keeps_its_plan
     doc = json.loads((report / "scores.json").read_text())
     assert doc["planner"]["quiet"] == 1.0 and doc["control"]["T_control"] == 10 and doc["config"] == str(config)
     assert f"--config {config}" in doc["command"] and [r["controller"] for r in doc["runs"]] == ["default"]
+    [run] = doc["runs"]  # the score's name, and the score (the metric) a number
+    assert run["name"] == "rock" and isinstance(run["score"], float)
