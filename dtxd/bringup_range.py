@@ -23,6 +23,7 @@ from dtxd.bringup import angle_of, joint_name, limp_bus, store_keys
 from dtxd.config import Config
 from dtxd.control.safety import SafetyConfig
 from dtxd.drivers.xm430_table import ADDR_PRESENT_POSITION
+from dtxd.dtxnet.config import soft_limits_problem
 
 MARGIN = 0.1  # rad kept inside each limit seen (--margin)
 MAX_MARGIN = 0.5  # rad: a larger --margin is refused
@@ -156,3 +157,8 @@ def check(ranges: list[JointRange]) -> None:
                     f" allows ({lo:+g} .. {hi:+g} rad, where it stops the arm): check the zero pose"
                     " (`dtxd servo zero`); nothing written"
                 )
+    # What would be written must also load: the daemon refuses soft limits within SOFT_MARGIN of the stops.
+    lows, highs = tuple(r.low + r.margin for r in ranges), tuple(r.high - r.margin for r in ranges)
+    problem = soft_limits_problem(lows, highs, "babble")
+    if problem:
+        raise ValueError(f"{problem}; a larger --margin keeps them inside; nothing written")

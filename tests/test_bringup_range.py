@@ -113,3 +113,13 @@ def test_range_without_a_config_file_is_refused_in_one_line(tmp_path: Path) -> N
     assert r.returncode == 78, r.stderr
     (line,) = _error_lines(r)
     assert "give --config FILE" in line
+
+
+def test_limits_the_daemon_would_refuse_are_not_written() -> None:
+    """Stops just inside the physical range with a small margin: limits within SOFT_MARGIN of it, refused by name."""
+    from dtxd.bringup_range import JointRange, check
+
+    near_stops = [JointRange(0, 1, -1.95, 1.95, 0.05), JointRange(1, 2, -2.0, 2.0, 0.05)]
+    with pytest.raises(ValueError, match=r"babble\.theta_min\[0\] = -1\.9 rad .*a larger --margin"):
+        check(near_stops)
+    check([JointRange(0, 1, -1.95, 1.95, 0.25), JointRange(1, 2, -2.0, 2.0, 0.05)])  # inside: accepted
