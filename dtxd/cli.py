@@ -144,7 +144,9 @@ def _parser() -> argparse.ArgumentParser:
     play.add_argument("--tempo", type=float, default=1.0, help="speed factor on the file's tempo (default 1)")
     play.add_argument("--start", type=int, default=1, metavar="BAR", help="start at this bar (default 1)")
     play.add_argument(
-        "--volume", metavar="LOW:HIGH", help="o of velocities 1 and 127 (default: 0.4 and the loudest the model lands)"
+        "--volume",
+        metavar="LOW:HIGH",
+        help="o of velocities 1 and 127 (default 0.4:1.6), or model: 127 the loudest strike the model lands",
     )
     play.add_argument("--lead", type=float, default=2.0, metavar="S", help="s before the first note (default 2)")
     play.add_argument("--skip-unplayable", action="store_true", help="drop the strikes too close to play, and say so")

@@ -146,8 +146,11 @@ def test_play_learns_the_model_from_the_daemons_status_and_warns_before_it_start
         opts = Options(path, volume=f"{level}:{level}")
         prepare(session, opts, read_input(opts), lines.append)
         default: list[str] = []
-        opts = Options(path)
+        opts = Options(path, volume="model")
         [p] = prepare(session, opts, read_input(opts), default.append)
+        plain: list[str] = []
+        opts = Options(path)
+        [q] = prepare(session, opts, read_input(opts), plain.append)
     # --volume: the asked o as given, the gaps the model's; the one close strike listed by bar and time.
     listed = [x for x in lines if x.startswith("  bar")]
     assert listed == [
@@ -155,9 +158,12 @@ def test_play_learns_the_model_from_the_daemons_status_and_warns_before_it_start
         f"strike; the model lands under half of those closer than {1e3 * ticks / 15:.0f} ms"
     ], lines
     assert any(x.startswith("warning: 1 of 4 strikes closer after the previous one") for x in lines), lines
-    # No --volume: the map from the table of the model the status names, 127 -> its loudest.
+    # --volume model: the map from the table of the model the status names, 127 -> its loudest.
     assert default[0].startswith(f"sim: velocities 1..127 -> o 0.40..{default_entry['loudest']:.2f}"), default
     assert [s.volume for s in p.first] == pytest.approx([default_entry["loudest"]] * 3 + [0.4])
+    # No --volume: the map before tables, and a line saying that 127 asks more than the model lands.
+    assert [s.volume for s in q.first] == pytest.approx([1.6] * 3 + [0.4])
+    assert any("the default map 0.4:1.6: velocity 127 asks o 1.6, above the loudest" in x for x in plain), plain
     assert daemon.bridge.accepted == accepted  # nothing was sent before the start
 
 

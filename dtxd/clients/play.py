@@ -9,9 +9,10 @@ What it does, in order; nothing is scheduled before the last check has passed:
 3. Asks each robot, alive by its liveliness token, for its status: its control rate and
    T_control, and the model it runs (type and sha256).
 4. Turns each robot's notes into strikes: notes within half a tick of each other are one strike
-   (the louder), its volume o from the velocity (`VolumeCurve`, linear: `--volume`, else the
-   model's range from the playability table PLAYABILITY, velocity 127 the loudest strike the
-   model lands; 0.4..1.6 for a model the table does not hold, with a line saying so). A
+   (the louder), its volume o from the velocity (`VolumeCurve`, linear: 0.4..1.6, `--volume
+   LOW:HIGH`, or with `--volume model` the model's range from the playability table
+   PLAYABILITY, velocity 127 the loudest strike the model lands; 0.4..1.6 for a model the
+   table does not hold, with a line saying so). A
    strike less than 2 ticks after the robot's previous one cannot be played: all of them are
    listed (bar, time, robot, gap), and play refuses to start (exit 65) unless
    `--skip-unplayable`, which drops them and says so. The strikes closer after the previous
@@ -113,7 +114,7 @@ def parse_part(text: str) -> Part:
 
 def parse_volume(text: str | None) -> VolumeCurve:
     """--volume LOW:HIGH, the o of velocities 1 and 127 (0 < LOW <= HIGH <= 2); the default curve without it."""
-    if text is None:
+    if text is None or text == MODEL_RANGE:  # the model's range is known only once its daemon answers
         return VolumeCurve()
     low, sep, high = text.partition(":")
     try:
@@ -263,13 +264,16 @@ def timed(p: Plan, start: float, seconds: float, loop: bool) -> Iterator[tuple[f
 
 # -- what the robot's model can play (issue 34) -------------------------------------------
 PLAYABILITY = "models/default/playability.json"  # per model: dtxd.experiments.playability writes it
+# --volume model: velocity 127 asks the loudest strike the model lands. A named option, not the default:
+# in the fleet's two-arm play it gave 2-3 unrequested hits in 16 notes per arm where the 0.4:1.6 map gives 0-1.
+MODEL_RANGE = "model"
 VELOCITY_FLOOR = 0.4  # o of velocity 1 where the model lands it: the low end of the map before tables
 LEVEL_SLACK = 0.05  # o: a strike this much above a level tabulated takes that level's gap
 
 
 @dataclass(frozen=True)
 class Reach:
-    """What a robot's model can play: the velocity map play uses by default, and the shortest gap per volume.
+    """What a robot's model can play: the velocity map of `--volume model`, and the shortest gap per volume.
 
     `gaps` holds (asked o, the shortest gap in s after the previous strike at which that volume
     lands, None where not even its isolated notes do), measured with trains of one volume.
@@ -668,14 +672,15 @@ def prepare(session: zenoh.Session, opts: Options, given: Input, out: Callable[[
             why = f" ({arm.reason})" if arm.reason else ""
             out(f"{robot} is in mode {arm.mode}{why}: its hits will not sound until it runs")
         reach = reach_of(arm, table)
-        if opts.volume is None:
+        if opts.volume == MODEL_RANGE:
             out(reach.source)
         else:
             reach = dataclasses.replace(reach, curve=curve)
             if reach.loudest is not None and curve.high > reach.loudest + LEVEL_SLACK:
+                given = f"--volume {opts.volume}" if opts.volume else f"the default map {curve.low:g}:{curve.high:g}"
                 out(
-                    f"{robot}: --volume {opts.volume}: velocity 127 asks o {curve.high:g}, above the loudest "
-                    f"strike its model lands (o {reach.loudest:.2f})"
+                    f"{robot}: {given}: velocity 127 asks o {curve.high:g}, above the loudest strike its model "
+                    f"lands (o {reach.loudest:.2f}; `--volume {MODEL_RANGE}` maps into its range)"
                 )
         reaches.append(reach)
         plans.append(plan(arm, strikes(mine, arm.period, reach.curve), score.seconds, opts.loop))
