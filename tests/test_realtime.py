@@ -57,7 +57,8 @@ def _run(tmp_path: Path, priority: int, preexec=None) -> tuple[dict, str]:
 
         def scheduled() -> bool:
             s = _status(port)
-            if s and s.get("scheduling") is not None and s.get("last_tick"):
+            # In run, not only started: a control path that starved the mic's thread would stay safe.
+            if s and s.get("scheduling") is not None and s.get("last_tick") and s.get("mode") == "run":
                 got.update(s)
                 return True
             return proc.poll() is not None
