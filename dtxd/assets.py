@@ -6,7 +6,6 @@ from importlib.resources import files
 from pathlib import Path
 
 DEFAULT_MODEL = "models/default/dtxnet-1-.pt"  # the default controller's checkpoint (docs/experiments.md)
-SIM_CONFIG = "models/sim.toml"  # the twin's calibrated config, which the shipped models were trained with
 
 
 def path(name: str) -> Path:

@@ -8,7 +8,6 @@ own behaviour on older code.
 
 from __future__ import annotations
 
-import asyncio
 import os
 import select
 import subprocess
@@ -198,16 +197,13 @@ def test_torque_disabled_under_an_active_driver_is_an_error_naming_the_servo(bus
     assert bus.servo(2).get("torque_enable") == 1
 
 
-def test_torque_disabled_is_raised_by_the_async_read_the_daemon_uses(bus, driver) -> None:
-    async def cycle() -> None:
-        await driver.aread()
-        with bus.lock:
-            bus.servo(1).set("torque_enable", 0)
-            bus.servo(2).set("torque_enable", 0)
-        await driver.aread()
-
+def test_torque_disabled_on_both_servos_names_both(bus, driver) -> None:
+    driver.read()
+    with bus.lock:
+        bus.servo(1).set("torque_enable", 0)
+        bus.servo(2).set("torque_enable", 0)
     with pytest.raises(HardwareFault, match=r"servos 1, 2 on "):
-        asyncio.run(cycle())
+        driver.read()
     assert driver.state is State.ERROR
 
 

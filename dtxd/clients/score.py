@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 DEFAULT_TEMPO = 500_000  # us per quarter note: 120 bpm, the MIDI default
-DRUM_CHANNEL = 9  # channel 10 in the 1-based numbering of General MIDI
 
 
 class ScoreError(ValueError):

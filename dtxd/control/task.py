@@ -181,7 +181,6 @@ class ControlTask:
         self.on_mode: Callable[[str, str], None] | None = None
         self.last: TickRecord | None = None
         self._plan = np.zeros(self.robot.motors)  # u_opt(i=1) of the previous period
-        self._applied = np.zeros(self.robot.motors)
         self._inputs_time = math.nan
         self._model_error = ""
         self._o, self._hit = 0.0, False  # o of the tick before and whether it was an onset, for the onsets
@@ -277,7 +276,6 @@ class ControlTask:
         except BusFault as exc:
             self._set_mode("error", f"servo bus: {exc}")
             self.counters.error_ticks += 1
-        self._applied = u
         return u
 
     def _range_fault(self, angle: np.ndarray) -> str:

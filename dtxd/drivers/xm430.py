@@ -11,7 +11,6 @@ retried transactions `drivers.xm430_bus`, the locked port and `scan` `drivers.xm
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import logging
 import math
@@ -183,11 +182,6 @@ class XM430Driver(Driver):
             raise LifecycleError(f"{self.name}: not configured")
         return self._bus_thread.submit(fn).result()
 
-    async def _on_bus_async(self, fn: Callable[[], R]) -> R:
-        if self._bus_thread is None:
-            raise LifecycleError(f"{self.name}: not configured")
-        return await asyncio.get_running_loop().run_in_executor(self._bus_thread, fn)
-
     # -- lifecycle hooks -------------------------------------------------------------------
     def _on_configure(self) -> None:
         self._bus_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="xm430-bus")
@@ -307,16 +301,6 @@ class XM430Driver(Driver):
         waiting for it: it runs while the caller computes its next command.
         """
         goal = self._on_bus(lambda: self._send(torque))
-        self._queue_poll()
-        return goal
-
-    async def aread(self) -> JointReading:
-        """`read` without blocking the event loop."""
-        return await self._on_bus_async(self._read_and_emit)
-
-    async def awrite(self, torque: np.ndarray | tuple[float, ...]) -> np.ndarray:
-        """`write` without blocking the event loop."""
-        goal = await self._on_bus_async(lambda: self._send(torque))
         self._queue_poll()
         return goal
 
