@@ -105,6 +105,8 @@ def health(d: Running) -> dict:
             **counters,
             "watchdog_expiries": getattr(d.task.robot, "watchdog_expiries", 0) if d.task else 0,
             "restarts": d.supervisor.restarts if d.supervisor else 0,
+            "failed_restarts": d.supervisor.failed_restarts if d.supervisor else 0,
+            "torque_losses": d.devices.bus.torque_losses if d.devices else 0,  # armed servos found with torque off
             "commands_rejected": d.bridge.rejected if d.bridge else 0,
             "commands_dropped": d.bridge.dropped if d.bridge else 0,
             "estop_malformed": d.bridge.estop_malformed if d.bridge else 0,
