@@ -128,15 +128,7 @@ class SetupBus(XM430Bus):
 
     def read(self, dxl_id: int, addr: int, size: int, signed: bool = False) -> int:
         """One control-table item (1, 2 or 4 bytes), retried; the status's alert bit is not an error here."""
-        reader = {1: self._ph.read1ByteTxRx, 2: self._ph.read2ByteTxRx, 4: self._ph.read4ByteTxRx}[size]
-
-        def once() -> int:
-            value, result, _ = reader(self._port, dxl_id, addr)
-            if result != COMM_SUCCESS:
-                self._fail_comm(result, [dxl_id])
-            return value
-
-        value = self.transact(f"read of address {addr} from servo {dxl_id}", once)
+        value = super().read(dxl_id, addr, size)
         return value - (1 << (8 * size)) if signed and value >= 1 << (8 * size - 1) else value
 
     def write_and_move(self, dxl_id: int, addr: int, value: int) -> None:
