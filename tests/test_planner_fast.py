@@ -67,8 +67,7 @@ def test_numpy_plans_as_torch_on_recorded_states(name: str, quiet: float, tolera
     if ck.model.config.uses_image:
         assert sum(s[1] is not None and s[1].any() for s in states) > TICKS // 2  # the twin's camera saw the arm
     ref = DTXNetController(ck, ControlConfig(), quiet, tolerance, engine="torch")
-    fast = DTXNetController(ck, ControlConfig(), quiet, tolerance)
-    assert fast.engine == "numpy"
+    fast = DTXNetController(ck, ControlConfig(), quiet, tolerance, engine="numpy")
     ties = 0
     for joints, image, target in states:
         if ck.model.config.uses_image and image is None:
@@ -116,7 +115,7 @@ def test_a_history_model_plans_as_torch(tmp_path: Path) -> None:
         train = TrainConfig(history=4)
         checkpoint.save(path, result, train, norm, SoundCalibration(0.004, 0.08), ImageConfig(), [])
         ck = Checkpoint(path)
-        ref, fast = DTXNetController(ck, engine="torch"), DTXNetController(ck)
+        ref, fast = DTXNetController(ck, engine="torch"), DTXNetController(ck, engine="numpy")
         rng = np.random.default_rng(3)
         for k in range(10):
             history = rng.normal(size=(4, 9)).astype(np.float32)

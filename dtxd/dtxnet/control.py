@@ -233,12 +233,13 @@ class DTXNetController:
         config: ControlConfig | None = None,
         quiet: float = 1.0,
         tolerance: int = 0,
-        engine: str = "numpy",
+        engine: str = "torch",
     ) -> None:
         """`quiet` weighs L_control where no target is asked, `tolerance` the ticks a strike may be off
-        (1 and 0: the paper's loss; PlannerConfig). `engine`: "numpy" (the same float32 sums in
-        NumPy with BPTT by hand, about 4 times faster) or "torch" (the model's modules and
-        torch.autograd: the reference the plans are checked against, tests/test_planner_fast.py)."""
+        (1 and 0: the paper's loss; PlannerConfig). `engine`: "torch" (the model's modules and
+        torch.autograd, the daemon's) or "numpy" (the same float32 sums in NumPy with BPTT by hand,
+        2-4 times faster; tests/test_planner_fast.py). Not yet the default: its rounding differs,
+        and over a lockstep minute the default's Random score on seeds 0-4 moved 0.735 -> 0.771."""
         if engine not in ("numpy", "torch"):
             raise ValueError(f"planner engine must be numpy or torch, got {engine!r}")
         self.engine = engine
